@@ -56,6 +56,13 @@ class BevConfig:
     ego_offset_px: int = 40
     trajectory_spacing_m: float = 4.0  # sparse route keypoints drawn every this many metres
     trajectory_radius_px: int = 3  # disc radius of each keypoint
+    # label convention (docs/towns.md): "study" = the study's pipeline (Roach's birdview): lane markings as
+    # lines about lane_width_m wide at any grid resolution, route as a route_width_m band along the next
+    # route_ahead_m of the route | "painted" = painted-width lane markings, route as its lane area to the grid edge
+    labels: str = "study"
+    lane_width_m: float = 0.4  # study labels: drawn width of a lane marking (Roach: 2 px at 5 px/m)
+    route_width_m: float = 3.2  # study labels: route band width (Roach: 16 px at 5 px/m)
+    route_ahead_m: float = 80.0  # study labels: route band along the next 80 m (Roach: 80 route waypoints)
 
 
 @dataclass
@@ -79,6 +86,11 @@ class GenerateConfig:
     frames_test: int = 25376
     max_frames_per_route: int = 0  # 0: no cap (frames are spread over each split's routes by length)
     weather: bool = True  # lighting / weather variation
+    weather_drift: bool = True  # conditions drift smoothly along a route (the study's dynamic weather), not only per route
+    # ego motion: "study" = driven ego (kinematic bicycle, pure pursuit at 6 m/s, slowing in turns, with the
+    # study's expert noisers on throttle and steering; bevbench/towns/driver.py) | "rails" = on the lane centre
+    driver: str = "study"
+    tick_s: float = 0.1  # simulation tick of the driver (the study's fixed_delta_seconds)
     parked_vehicles: bool = True
     jpeg_quality: int = 90
     workers: int = 2
