@@ -177,7 +177,7 @@ def test_show_sample_figure(reference, tmp_path):
     targets), the PNG is written, a frame that does not exist is a user error naming --frame."""
     import numpy as np
 
-    from bevbench.render.figure import PANEL_BACKGROUND, PANEL_COLOURS, binary_panel, show_sample
+    from bevbench.data.sample_figure import PANEL_BACKGROUND, PANEL_COLOURS, binary_panel, show_sample
 
     m = np.array([[0, 1], [1, 0]], np.uint8)
     rgb = binary_panel(m, PANEL_COLOURS["lane"])

@@ -15,7 +15,7 @@ def register(subparsers) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from bevbench.render.figure import show_sample
+    from bevbench.data.sample_figure import show_sample
 
     path = show_sample(args.dir, args.frame, args.out, town=args.town, route=args.route)
     print(f"wrote {path}")

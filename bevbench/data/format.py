@@ -19,8 +19,6 @@ trajectory uint8 {0,1} [h,w].
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +26,9 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from bevbench.calibration import camera_calibration  # noqa: F401  (re-exported: part of this module's API)
 from bevbench.errors import BevbenchError
+from bevbench.io import atomic_write_bytes, atomic_write_json, atomic_write_text  # noqa: F401  (re-exported)
 
 FORMAT_NAME = "bevbench-dataset"
 FORMAT_VERSION = 1
@@ -63,26 +63,8 @@ def trajectory_path(rdir: str | Path, frame: int) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------- atomic writes
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temp file beside ``path`` and rename it into place (never a half-written file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+# atomic_write_bytes / atomic_write_text / atomic_write_json live in bevbench.io (below the towns and render
+# layers, which use them too) and are re-exported here (imported at the top of this module)
 
 
 # ----------------------------------------------------------------------------------------------- encodings
@@ -162,9 +144,7 @@ def read_trajectory(path: str | Path) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------- calibration
-def camera_calibration(K: np.ndarray, E: np.ndarray, width: int, height: int, **extra: Any) -> dict[str, Any]:
-    """One camera's calibration entry: K [3,3] for a ``width`` x ``height`` image, E [4,4] camera-to-ego."""
-    return {"K": np.asarray(K, float).tolist(), "E": np.asarray(E, float).tolist(), "width": int(width), "height": int(height), **extra}
+# camera_calibration (one camera's entry) lives in bevbench.calibration, re-exported here
 
 
 def write_calibration(rdir: str | Path, cameras: dict[str, dict[str, Any]]) -> None:

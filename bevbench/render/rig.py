@@ -13,8 +13,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from bevbench.calibration import camera_calibration
 from bevbench.config import CameraConfig
-from bevbench.data.format import camera_calibration
 from bevbench.errors import BevbenchError
 from bevbench.geometry import carla_matrix, intrinsics_from_fov, pixel_rays_ego, project_points
 

@@ -32,7 +32,7 @@ def plot_town(town: Town, routes: list[Route], out: str | Path, px_m: float = 0.
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bevbench.data.format import atomic_write_bytes
+    from bevbench.io import atomic_write_bytes
 
     r = town.raster
     f = max(1, int(round(px_m / r.resolution)))

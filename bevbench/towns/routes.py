@@ -312,7 +312,7 @@ def read_routes_xml(path: str | Path) -> list[dict]:
 
 def write_routes_xml(routes: list[Route], path) -> None:
     """Write routes as a CARLA Leaderboard 1.0 route file (sparse keypoints + weather), atomically."""
-    from bevbench.data.format import atomic_write_text
+    from bevbench.io import atomic_write_text
 
     root = ET.Element("routes")
     for r in routes:
