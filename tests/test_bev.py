@@ -1,4 +1,5 @@
-"""BEV ground truth conventions: a known world point lands in the expected BEV pixel (yaw 30 deg), channels."""
+"""BEV ground truth conventions: a known world point lands in the expected BEV pixel (yaw 30 deg), channels
+(painted labels here; the study convention in tests/test_bev_study.py)."""
 import math
 
 import numpy as np
@@ -42,7 +43,7 @@ def test_known_world_point_lands_in_expected_pixel(yaw):
     # ego frame (x fwd, y right) point (10.1, 4.1) -> world via the CARLA yaw rotation, worked by hand
     ex, ey = 10.1, 4.1
     P = (ego["x"] + c * ex - s * ey, ego["y"] + s * ex + c * ey)
-    bev = BevTargets(_synthetic_town([P]), grid, BevConfig())
+    bev = BevTargets(_synthetic_town([P]), grid, BevConfig(labels="painted"))
     t = bev.targets(route, 20.0)
     # row = (192 - 0.5 - 40) - 10.1 / 0.2 = 101, col = (96 - 0.5) + 4.1 / 0.2 = 116 (ahead and to the RIGHT)
     assert t[0, 101, 116] == 1 and t[1, 101, 116] == 1
@@ -53,7 +54,7 @@ def test_known_world_point_lands_in_expected_pixel(yaw):
 
 def test_route_and_trajectory_geometry():
     grid = BevGrid()
-    cfg = BevConfig(trajectory_spacing_m=4.0, trajectory_radius_px=3)
+    cfg = BevConfig(trajectory_spacing_m=4.0, trajectory_radius_px=3, labels="painted")
     route = _straight_route(0.0, 0.0, 30.0)
     bev = BevTargets(_synthetic_town([]), grid, cfg)
     t = bev.targets(route, 21.0)
@@ -80,9 +81,10 @@ def town02():
     return load_town("Town02", cfg=TownConfig(raster_resolution=0.1))
 
 
-def test_real_town_channels_and_handedness(town02):
+@pytest.mark.parametrize("labels", ["study", "painted"])
+def test_real_town_channels_and_handedness(town02, labels):
     routes = load_routes(town02, route_ids=[0, 3])
-    cfg = BevConfig()
+    cfg = BevConfig(labels=labels)
     grid = BevGrid(cfg.height, cfg.width, cfg.resolution, cfg.ego_offset_px)
     bev = BevTargets(town02, grid, cfg)
     er, ec = int(grid.ego_row), int(grid.ego_col)
@@ -104,7 +106,7 @@ def test_real_town_channels_and_handedness(town02):
 def test_quick_and_smoke_grids_keep_thin_lines(town02):
     route = load_routes(town02, route_ids=[1])[0]
     for preset_res, size, off in ((0.4, 96, 20), (0.8, 48, 10)):
-        cfg = BevConfig(height=size, width=size, resolution=preset_res, ego_offset_px=off)
+        cfg = BevConfig(height=size, width=size, resolution=preset_res, ego_offset_px=off, labels="painted")
         bev = BevTargets(town02, BevGrid(size, size, preset_res, off), cfg)
         lane_on = [bev.targets(route, float(s))[1].sum() for s in range(20, 400, 20)]
         assert np.mean(lane_on) > 0  # 0.125 m paint survives at 0.4 and 0.8 m/px

@@ -13,7 +13,9 @@ an unmirrored top view: x right, y down). Default ``res`` = 0.1 m/px (``TownConf
   ``BottsDots`` (0.3 m dots every 1.2 m); ``NONE``, ``Other``, ``Grass`` and ``Curb`` are not paint. Each line
   has the marking's own width (``LaneMarking.width``; 0.15 m when the file gives none, CARLA's usual). Broken
   lines follow CARLA's pattern: 3 m of paint then a 6 m gap, phased by the road's s coordinate so the two
-  lanes sharing a centre line paint the same dashes. ``lane_yellow`` is the yellow subset.
+  lanes sharing a centre line paint the same dashes. ``lane_yellow`` is the yellow subset. The centre line of
+  every painted piece is kept (``WorldRaster.markings``) so :func:`marking_layer` can redraw the markings at
+  another width (the study's 0.4 m lane labels, :mod:`bevbench.towns.bev`).
 """
 from __future__ import annotations
 
@@ -109,6 +111,7 @@ def rasterise(lanes: LaneSamples, road_s: np.ndarray, marking_widths: tuple[np.n
     normals_all = _normals(lanes.yaw)
     polys: dict[str, list[np.ndarray]] = {"road": [], "sidewalk": [], "shoulder": []}
     paint: dict[str, list[np.ndarray]] = {"lane": [], "lane_yellow": []}
+    markings: list[tuple[np.ndarray, np.ndarray]] = []
     lw, rw = marking_widths
     for run in _runs(keys):
         idx = order[run]
@@ -159,10 +162,30 @@ def rasterise(lanes: LaneSamples, road_s: np.ndarray, marking_widths: tuple[np.n
                             else:
                                 seg_pts, seg_n = line[seg], nrm[seg]
                             poly = _strip(seg_pts, seg_n, hw, hw, 0.0)
+                            markings.append((seg_pts, seg_n))
                             if poly is not None:
                                 paint["lane"].append(poly)
                                 if yellow:
                                     paint["lane_yellow"].append(poly)
     for name, plist in {**polys, **paint}.items():
         _fill(layers[RASTER_LAYERS.index(name)], plist, o, resolution)
-    return WorldRaster(layers=layers, origin=origin, resolution=float(resolution))
+    return WorldRaster(layers=layers, origin=origin, resolution=float(resolution), markings=markings)
+
+
+def marking_layer(raster: WorldRaster, width_m: float) -> np.ndarray:
+    """uint8 {0,1} [H,W] on the raster's grid: every painted line piece redrawn ``width_m`` wide about its
+    centre line (the study's lane-label convention: Roach draws markings 2 px wide at 5 px/m, i.e. 0.4 m, at
+    whatever width they are painted)."""
+    img = np.zeros(raster.shape, np.uint8)
+    # cv2.fillPoly also fills the pixels its outline passes through, which widens a band by about one pixel:
+    # draw one raster pixel narrower so the filled area is width_m per metre of line
+    half = max(float(width_m) - raster.resolution, raster.resolution) / 2.0
+    polys = []
+    for pts, nrm in raster.markings:
+        hw = np.full(len(pts), half)
+        # extend each piece by the width's half at both ends, like a line drawn with a square pen
+        poly = _strip(pts, nrm, hw, hw, half)
+        if poly is not None:
+            polys.append(poly)
+    _fill(img, polys, np.asarray(raster.origin), raster.resolution)
+    return img

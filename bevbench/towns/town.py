@@ -27,6 +27,9 @@ class WorldRaster:
     layers: np.ndarray  # [L,H,W] uint8 {0,1}
     origin: tuple[float, float]  # world (x, y) metres of pixel centre (0, 0)
     resolution: float  # metres per pixel
+    #: centre lines of every painted line piece (a dash, a solid run, one line of a double marking): pairs of
+    #: points [P,2] and their unit right-normals [P,2], world metres (the study's lane labels redraw them)
+    markings: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
     def layer(self, name: str) -> np.ndarray:
         """One layer [H,W] by name."""
