@@ -1,6 +1,6 @@
 """Layering: lower layers never import higher ones (read from the source's AST, so lazy imports count too).
 
-geometry / io / calibration / errors / config -> towns -> render -> data (and record) -> models / training
+geometry / io / calibration / errors / config -> towns -> render -> data (and record, robustness) -> models / training
 -> sweep / report -> commands / cli. In particular nothing under ``bevbench/render`` or ``bevbench/towns``
 imports ``bevbench.data``.
 """
@@ -16,7 +16,7 @@ LAYERS = {
     "errors": 0, "io": 0, "calibration": 0, "geometry": 0, "config": 0,
     "towns": 1,
     "render": 2,
-    "data": 3, "record": 3,
+    "data": 3, "record": 3, "robustness": 3,
     "models": 4, "training": 4,
     "sweep": 5, "report": 5,
     "commands": 6, "cli": 6,
@@ -61,7 +61,8 @@ def _modules():
 
 
 def test_every_package_module_has_a_layer():
-    assert {m.split(".")[1] for _, m in _modules()} <= set(LAYERS)
+    unplaced = {m.split(".")[1] for _, m in _modules()} - set(LAYERS)
+    assert not unplaced, f"add {sorted(unplaced)} to LAYERS in tests/test_layering.py (and to DESIGN.md's layering)"
 
 
 def test_render_and_towns_never_import_data():
