@@ -82,6 +82,9 @@ class FakeServer:
         assert self.ego is not None
         self.cameras = list(cameras)
 
+    def road_pose(self, pose):
+        return dict(pose)  # flat roads
+
     def teleport(self, pose, speed: float = 0.0) -> None:
         self.pending = ({**pose, "x": pose["x"] + self.teleport_error_m}, speed)
         self.teleports += 1
@@ -294,6 +297,12 @@ def test_spacing_of_a_partial_split_matches_the_whole(tmp_path):
         run_job(tmp_path / "b", cfg, layer=fake_layer({0: {}, 1: {}}), route_ids=[1])
 
 
+def test_carla_maps_are_the_servers():
+    from bevbench.record.recorder import CARLA_MAPS
+
+    assert "Town10" not in CARLA_MAPS and {"Town10HD", "Town10HD_Opt", "Town01_Opt", "Town15"} <= set(CARLA_MAPS)
+
+
 def test_project_on_route():
     r = make_route("Town01", 0)
     s, lat = project_on_route(r, (10.0, 1.5), 10.0)
@@ -501,9 +510,9 @@ def test_cli_records_with_a_server(monkeypatch, capsys, tmp_path):
     made = []
 
     class CliFake(FakeServer):
-        def __init__(self, host, port, timeout_s):
+        def __init__(self, host, port, timeout_s, load_timeout_s):
             super().__init__()
-            made.append((host, port, timeout_s))
+            made.append((host, port, timeout_s, load_timeout_s))
 
         def __enter__(self):
             return self
@@ -518,7 +527,7 @@ def test_cli_records_with_a_server(monkeypatch, capsys, tmp_path):
     args = ["record", "--host", "h", "--port", "2001", "--town", "Town01", "--routes", str(routes), "--route-ids", "1",
             "--out", str(tmp_path / "d"), "--preset", "smoke", "--spacing", "8", "--set", "record.settle_ticks=0", "--no-progress"]
     assert main(args) == 0
-    assert made == [("h", 2001, 20.0)]
+    assert made == [("h", 2001, 20.0, 120.0)]
     assert fmt.list_routes(tmp_path / "d") == [("Town01", 1)]
     assert "11 frames" in capsys.readouterr().out
     assert main(args[:-1] + ["--routes", str(tmp_path / "nope.xml")]) == 2

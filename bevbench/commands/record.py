@@ -39,6 +39,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, help="dataset folder (created; resumed when it exists)")
     p.add_argument("--preset", default="paper", help="config preset: rig, BEV grid, frame counts (default: paper)")
     p.add_argument("--timeout", type=float, default=None, help="seconds before a silent server counts as lost (default: record.timeout_s)")
+    p.add_argument("--load-timeout", type=float, default=None, help="seconds a map load may take (default: record.load_timeout_s, 120)")
     p.add_argument("--spacing", type=float, default=None, help="frame spacing in metres (default: the generator's spacing for the route's split)")
     p.add_argument("--mode", choices=("teleport", "drive"), default=None, help="teleport along the route (default) or drive it with a controller")
     world = p.add_mutually_exclusive_group()
@@ -56,7 +57,8 @@ def run(args) -> int:
     from bevbench.record.server import CarlaServer
 
     overrides = parse_set_args(args.set)
-    for key, value in (("record.host", args.host), ("record.port", args.port), ("record.timeout_s", args.timeout), ("record.mode", args.mode)):
+    for key, value in (("record.host", args.host), ("record.port", args.port), ("record.timeout_s", args.timeout),
+                       ("record.load_timeout_s", args.load_timeout), ("record.mode", args.mode)):
         if value is not None:
             overrides[key] = value
     cfg = resolve(args.preset, overrides)
@@ -69,7 +71,7 @@ def run(args) -> int:
         from bevbench.errors import BevbenchError
 
         raise BevbenchError("no such routes file", path=job.routes_file, field="--routes")
-    with CarlaServer(cfg.record.host, cfg.record.port, cfg.record.timeout_s) as server:
+    with CarlaServer(cfg.record.host, cfg.record.port, cfg.record.timeout_s, load_timeout_s=cfg.record.load_timeout_s) as server:
         results = record(server, job, cfg, show_progress=not args.no_progress)
     new = sum(r.new_frames for r in results)
     total = sum(r.frames for r in results)

@@ -12,7 +12,8 @@ Flow of :func:`record`:
 2. routes from the routes file (:func:`bevbench.towns.load_routes`, densified at 1 m), weather per route;
 3. synchronous mode with ``record.fixed_delta_s``, the ego and the config's camera rig;
 4. per route, frames at ``s_k`` along the dense route (:func:`frame_positions`), either **teleport**
-   (``set_transform``, ``settle_ticks`` ticks, one capture tick; the pose written is the route pose) or
+   (``set_transform``, ``settle_ticks`` ticks, one capture tick; the pose written is the route pose with z,
+   pitch and roll of the server's road there, :meth:`Server.road_pose`) or
    **drive** (pure-pursuit steering + PID speed on ``VehicleControl``; a frame is captured on the first
    tick at which the ego's projection on the route passes ``s_k``; the pose written is the ego's own);
 5. per frame :func:`bevbench.data.format.write_frame`, then the route's progress file
@@ -46,8 +47,12 @@ from bevbench.record.server import POSE_KEYS, CameraSpec, Server, weather_kwargs
 #: Version of the progress files under ``<out>/.record/``.
 PROGRESS_VERSION = 1
 MODES = ("teleport", "drive")
-#: Maps the server knows by name (``client.load_world``); CARLA 0.9.16's towns.
-CARLA_MAPS = tuple(f"Town{i:02d}" for i in (1, 2, 3, 4, 5, 6, 7, 10, 11, 12, 13, 15)) + ("Town10HD",)
+#: Maps the server knows by name (``client.load_world``): CARLA 0.9.16's towns (with the additional maps), the
+#: layered ``_Opt`` variants included. There is no ``Town10``: it is ``Town10HD`` / ``Town10HD_Opt``.
+CARLA_MAPS = (
+    tuple(f"Town{i:02d}{opt}" for i in range(1, 8) for opt in ("", "_Opt"))
+    + ("Town10HD", "Town10HD_Opt", "Town11", "Town12", "Town13", "Town15")
+)
 
 
 # ============================================================================================ frame schedule
@@ -348,7 +353,7 @@ def record_route(
     if mode == "teleport":
         for k in range(done, len(s_frames)):
             s_k = float(s_frames[k])
-            pose = layer.frame_pose(route, s_k)
+            pose = server.road_pose(layer.frame_pose(route, s_k))  # cameras follow a sloped road
             server.teleport(pose)
             for _ in range(int(cfg.record.settle_ticks)):
                 server.tick()
@@ -382,9 +387,9 @@ def _drive(server: Server, route, s_frames: np.ndarray, rows: list, saved: dict 
         stalled, best = float(saved["stalled_s"]), float(saved["best_s_m"])
         throttle, steer, brake = saved["command"]
     else:
-        pose, speed, s_now, stalled, best = layer.frame_pose(route, 0.0), 0.0, 0.0, 0.0, 0.0
+        pose, speed, s_now, stalled, best = server.road_pose(layer.frame_pose(route, 0.0)), 0.0, 0.0, 0.0, 0.0
         throttle, steer, brake = follower.step(route, pose, speed, s_now)
-    server.teleport(pose, speed)
+    server.teleport(pose, speed)  # at `speed`, no spin: nothing of the previous route's motion is kept
     server.control(throttle, steer, brake)
     k = len(rows)
     while k < len(s_frames):
@@ -557,7 +562,7 @@ def record(server: Server, job: RecordJob, cfg: Config, *, layer: TownLayer | No
         results.extend(RouteResult(r.town, r.route_id, len(fmt.read_index(fmt.route_dir(job.out, r.town, r.route_id))), 0, True) for r in routes if r not in todo)
         if todo:
             server.set_synchronous(cfg.record.fixed_delta_s)
-            first = layer.frame_pose(todo[0], 0.0)
+            first = server.road_pose(layer.frame_pose(todo[0], 0.0))
             server.spawn_ego(first, blueprint=cfg.record.vehicle, physics=cfg.record.mode == "drive")
             server.attach_cameras(specs)
             with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), disable=not show_progress) as bar:

@@ -9,12 +9,16 @@ the same dicts :func:`bevbench.towns.frame_pose` returns. Images come back RGB u
 
 Any failure of the connection (a time-out, a crashed or restarted server, a sensor that stops sending) is
 raised as :class:`ServerLost`, a :class:`~bevbench.errors.BevbenchError`, so the CLI prints one line and
-exits 2 while the recorder keeps the frames written so far.
+exits 2 while the recorder keeps the frames written so far. CARLA raises the same ``RuntimeError`` for faults
+that a rerun would only repeat (an unknown map, a spawn collision, an OpenDRIVE the server cannot build); those
+are told apart by their text, or by the server still answering ``get_server_version``, and raised as a plain
+:class:`~bevbench.errors.BevbenchError` that names the cause (:meth:`CarlaServer._server_error`).
 """
 from __future__ import annotations
 
 import math
 import queue
+import re
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -44,8 +48,18 @@ WEATHER_KEYS = (
 )
 
 
+#: The weather of a route without ``<weather>``: the leaderboard's route parser uses
+#: ``carla.WeatherParameters(sun_altitude_angle=70)``, every other field at its default.
+DEFAULT_WEATHER = {"sun_altitude_angle": 70.0}
+
 #: Said with every lost-connection error.
 RESUME_HINT = "frames written so far are kept; run the same command again to resume"
+
+
+def _angle(deg: float) -> float:
+    """Degrees wrapped to (-180, 180]."""
+    a = (float(deg) + 180.0) % 360.0 - 180.0
+    return 180.0 if a == -180.0 else a
 
 
 class ServerLost(BevbenchError):
@@ -102,7 +116,12 @@ class Server(Protocol):
 
     def set_weather(self, weather: dict[str, float]) -> None:
         """Apply route-file weather (keys in :data:`WEATHER_KEYS`; missing keys take ``carla.WeatherParameters``
-        defaults); an empty dict (a route without ``<weather>``) is CARLA's ``ClearNoon``."""
+        defaults); an empty dict (a route without ``<weather>``) is the leaderboard's default,
+        :data:`DEFAULT_WEATHER`."""
+
+    def road_pose(self, pose: dict[str, float]) -> dict[str, float]:
+        """``pose`` with z, pitch and roll of the road under it (the server map's waypoint there), x, y and yaw
+        kept; unchanged where no driving lane is under it. Sloped roads: the ego and its cameras follow the road."""
 
     def spawn_ego(self, pose: dict[str, float], *, blueprint: str, physics: bool) -> None:
         """Spawn the ego vehicle at ``pose``; ``physics=False`` for teleporting (no gravity, no collisions)."""
@@ -111,7 +130,8 @@ class Server(Protocol):
         """Spawn one ``sensor.camera.rgb`` per spec, rigidly attached to the ego, each feeding its own queue."""
 
     def teleport(self, pose: dict[str, float], speed: float = 0.0) -> None:
-        """Move the ego to ``pose`` (applied at the next tick) with forward speed ``speed`` m/s."""
+        """Move the ego to ``pose`` (applied at the next tick) with forward speed ``speed`` m/s and, with physics
+        on, no rotation: nothing of the ego's motion before the teleport is kept."""
 
     def control(self, throttle: float, steer: float, brake: float) -> None:
         """Apply a ``carla.VehicleControl`` (throttle, brake in [0, 1]; steer in [-1, 1], positive = right)."""
@@ -159,18 +179,23 @@ def weather_kwargs(weather: dict[str, Any], *, source: str = "routes file") -> d
 class CarlaServer:
     """:class:`Server` over a ``carla.Client`` (the only code in bevbench that calls the server).
 
-    ``timeout_s`` bounds every network call, ticks and sensor reads included. Use as a context manager: the
-    exit restores asynchronous mode and destroys the spawned actors, whatever happened inside.
+    ``timeout_s`` bounds every network call, ticks and sensor reads included; ``load_timeout_s`` bounds a map
+    load (``load_world`` / ``generate_opendrive_world``), which on a cold server can take minutes. Use as a
+    context manager: the exit restores the server's settings (asynchronous mode) and destroys the spawned actors,
+    whatever happened inside.
     """
 
-    def __init__(self, host: str = "localhost", port: int = 2000, timeout_s: float = 20.0):
+    def __init__(self, host: str = "localhost", port: int = 2000, timeout_s: float = 20.0, load_timeout_s: float = 120.0):
         import carla  # heavy: imported only when a server is actually used
 
         self._carla = carla
         self.host, self.port, self.timeout_s = host, int(port), float(timeout_s)
+        self.load_timeout_s = max(float(load_timeout_s), self.timeout_s)
         self._where = f"{host}:{self.port}"
         self._original_settings = None
         self._ego = None
+        self._physics = False
+        self._map = None  # carla.Map of the loaded world (road_pose), fetched once
         self._cameras: list[tuple[CameraSpec, Any, queue.Queue]] = []
         self._client = carla.Client(host, self.port)
         self._client.set_timeout(self.timeout_s)
@@ -179,12 +204,59 @@ class CarlaServer:
 
     # ------------------------------------------------------------------ plumbing
     def _call(self, what: str, fn, *args, **kwargs):
-        """Run one client call; a RuntimeError (time-out, lost connection) becomes :class:`ServerLost`."""
+        """Run one client call; a RuntimeError becomes :class:`ServerLost` (time-out, lost connection) or a
+        :class:`BevbenchError` naming the cause (:meth:`_server_error`)."""
         try:
             return fn(*args, **kwargs)
         except RuntimeError as exc:
-            detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ServerLost(f"{what} failed ({detail}); {RESUME_HINT}", path=f"carla://{self._where}") from exc
+            raise self._server_error(what, exc) from exc
+
+    def _load(self, what: str, fn, *args):
+        """A map load under ``load_timeout_s`` (the client waits that long for the new episode), then back."""
+        self._map = None
+        self._client.set_timeout(self.load_timeout_s)
+        try:
+            return self._call(what, fn, *args)
+        finally:
+            self._client.set_timeout(self.timeout_s)
+
+    def _server_error(self, what: str, exc: RuntimeError) -> BevbenchError:
+        """Tell a lost server (:class:`ServerLost`: rerun to resume) from a fault that a rerun would repeat."""
+        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        where = f"carla://{self._where}"
+        low = detail.lower()
+        if "failed to connect to newly created map" in low:  # the client stopped waiting for the new episode
+            return ServerLost(
+                f"{what} did not finish within record.load_timeout_s = {self.load_timeout_s:g} s ({detail}); a cold "
+                f"load of a big map can take longer: raise it (--set record.load_timeout_s=300); {RESUME_HINT}", path=where)
+        if "time-out" in low or "timed out" in low:
+            return ServerLost(f"{what} failed ({detail}); {RESUME_HINT}", path=where)
+        unknown_map = re.search(r"map '(.*)' not found", detail, re.IGNORECASE)
+        if unknown_map or low == "map not found":
+            name = repr(unknown_map.group(1)) if unknown_map else f"of {what}"
+            return BevbenchError(f"the server has no map {name} ({detail}){self._maps_hint()}", path=where, field="--town")
+        if "spawn failed because of collision" in low:
+            return BevbenchError(
+                f"{what} failed ({detail}): another actor (a vehicle left by another client?) or the map's geometry "
+                f"is in the way there; destroy it or restart the server", path=where)
+        if "spawn failed because of invalid actor description" in low:
+            return BevbenchError(f"{what} failed ({detail}): check record.vehicle and the rig's camera sizes and FOV", path=where)
+        if "opendrive" in low and ("pars" in low or "generat" in low):
+            return BevbenchError(f"the server could not build a world from the OpenDRIVE map ({what}: {detail}); fix the file", path=where)
+        try:  # an unknown text: lost only if the server stopped answering
+            self._client.get_server_version()
+        except RuntimeError:
+            return ServerLost(f"{what} failed ({detail}) and the server no longer answers; {RESUME_HINT}", path=where)
+        return BevbenchError(
+            f"{what} failed ({detail}); the server still answers, so this is not a lost connection and a rerun would "
+            f"repeat it until its cause is fixed", path=where)
+
+    def _maps_hint(self) -> str:
+        try:
+            names = sorted({str(m).split("/")[-1] for m in self._client.get_available_maps()})
+        except RuntimeError:
+            return ""
+        return f"; the server's maps: {', '.join(names)}" if names else ""
 
     def _transform(self, p: dict[str, float]):
         c = self._carla
@@ -207,7 +279,7 @@ class CarlaServer:
     def load_map(self, town: str) -> None:
         if self.map_name().split("/")[-1] == town:
             return
-        self._world = self._call(f"load_world({town!r})", self._client.load_world, town)
+        self._world = self._load(f"load_world({town!r})", self._client.load_world, town)
 
     def load_opendrive(self, xodr: str) -> None:
         c = self._carla
@@ -215,7 +287,7 @@ class CarlaServer:
             vertex_distance=2.0, max_road_length=50.0, wall_height=0.0, additional_width=0.6,
             smooth_junctions=True, enable_mesh_visibility=True, enable_pedestrian_navigation=False,
         )
-        self._call("generate_opendrive_world", self._client.generate_opendrive_world, xodr, params)
+        self._load("generate_opendrive_world", self._client.generate_opendrive_world, xodr, params)
         self._world = self._call("get_world", self._client.get_world)
 
     def opendrive(self) -> str:
@@ -227,9 +299,11 @@ class CarlaServer:
             self._original_settings = self._call("get_settings", self._world.get_settings)
         settings.synchronous_mode = True
         settings.fixed_delta_seconds = float(fixed_delta_s)
+        settings.no_rendering_mode = False  # a server left in no-rendering mode sends no camera images
         self._call("apply_settings", self._world.apply_settings, settings)
 
     def restore_asynchronous(self) -> None:
+        # the settings found by set_synchronous (no-rendering mode included), asynchronous
         try:
             settings = self._original_settings or self._world.get_settings()
             settings.synchronous_mode = False
@@ -240,9 +314,25 @@ class CarlaServer:
             pass  # the server is gone: a restarted server starts asynchronous anyway
 
     def set_weather(self, weather: dict[str, float]) -> None:
-        # a route without <weather> gets ClearNoon (the leaderboard's default), never the previous route's weather
-        params = self._carla.WeatherParameters(**weather_kwargs(weather)) if weather else self._carla.WeatherParameters.ClearNoon
+        # a route without <weather> gets the leaderboard's default, never the previous route's weather
+        params = self._carla.WeatherParameters(**(weather_kwargs(weather) if weather else DEFAULT_WEATHER))
         self._call("set_weather", self._world.set_weather, params)
+
+    def road_pose(self, pose: dict[str, float]) -> dict[str, float]:
+        c = self._carla
+        if self._map is None:
+            self._map = self._call("get_map", self._world.get_map)
+        loc = c.Location(x=float(pose["x"]), y=float(pose["y"]), z=float(pose["z"]))
+        wp = self._call("get_waypoint", self._map.get_waypoint, loc, True, c.LaneType.Driving)
+        if wp is None:
+            return dict(pose)
+        t = wp.transform
+        if math.hypot(t.location.x - loc.x, t.location.y - loc.y) > max(float(wp.lane_width), 1.0):
+            return dict(pose)  # not on a driving lane: nothing to follow
+        pitch, roll = _angle(t.rotation.pitch), _angle(t.rotation.roll)
+        if abs(_angle(t.rotation.yaw - float(pose["yaw"]))) > 90.0:  # the lane runs the other way
+            pitch, roll = -pitch, -roll
+        return {**pose, "z": float(t.location.z), "pitch": pitch, "roll": roll}
 
     def spawn_ego(self, pose: dict[str, float], *, blueprint: str, physics: bool) -> None:
         lib = self._call("get_blueprint_library", self._world.get_blueprint_library)
@@ -252,8 +342,10 @@ class CarlaServer:
             raise BevbenchError(f"blueprint {blueprint!r} not on this server", field="record.vehicle") from exc
         bp.set_attribute("role_name", "hero")
         lifted = dict(pose, z=float(pose["z"]) + 0.5)  # spawn clear of the road, then settle
-        self._ego = self._call("spawn_actor(ego)", self._world.spawn_actor, bp, self._transform(lifted))
-        self._call("set_simulate_physics", self._ego.set_simulate_physics, bool(physics))
+        at = f"x={lifted['x']:.2f}, y={lifted['y']:.2f}, z={lifted['z']:.2f}"
+        self._ego = self._call(f"spawn_actor(ego {blueprint} at {at})", self._world.spawn_actor, bp, self._transform(lifted))
+        self._physics = bool(physics)
+        self._call("set_simulate_physics", self._ego.set_simulate_physics, self._physics)
 
     def attach_cameras(self, cameras: list[CameraSpec]) -> None:
         lib = self._call("get_blueprint_library", self._world.get_blueprint_library)
@@ -270,11 +362,14 @@ class CarlaServer:
             self._cameras.append((spec, actor, q))
 
     def teleport(self, pose: dict[str, float], speed: float = 0.0) -> None:
-        self._call("set_transform", self._ego.set_transform, self._transform(pose))
-        if speed:
-            yaw = math.radians(float(pose["yaw"]))
-            v = self._carla.Vector3D(x=speed * math.cos(yaw), y=speed * math.sin(yaw), z=0.0)
+        transform = self._transform(pose)
+        self._call("set_transform", self._ego.set_transform, transform)
+        if self._physics or speed:
+            # set_transform on a physics actor is a TeleportPhysics teleport, which keeps the velocities: without
+            # these the ego would start a route with the last route's speed and spin (zero included, always)
+            v = transform.get_forward_vector() * float(speed)
             self._call("set_target_velocity", self._ego.set_target_velocity, v)
+            self._call("set_target_angular_velocity", self._ego.set_target_angular_velocity, self._carla.Vector3D(x=0.0, y=0.0, z=0.0))
 
     def control(self, throttle: float, steer: float, brake: float) -> None:
         ctl = self._carla.VehicleControl(throttle=float(throttle), steer=float(steer), brake=float(brake))
@@ -307,11 +402,11 @@ class CarlaServer:
 
     def destroy_actors(self) -> None:
         for _spec, actor, _q in self._cameras:
-            try:
-                actor.stop()
-                actor.destroy()
-            except RuntimeError:
-                pass
+            for step in (actor.stop, actor.destroy):  # apart: a sensor that fails to stop is still destroyed
+                try:
+                    step()
+                except RuntimeError:
+                    pass
         self._cameras = []
         if self._ego is not None:
             try:
