@@ -98,6 +98,21 @@ class GenerateConfig:
 
 
 @dataclass
+class DriveConfig:
+    """The driven ego of ``generate.driver=study`` (bevbench/towns/driver.py): kinematic bicycle, pure pursuit,
+    the study's expert noisers (throttle: 15 events/min, intensity 10, min 2 s; steer: 25/min, 4, 0.5 s)."""
+
+    speed_mps: float = 6.0  # the study's constant-speed agent
+    min_speed_mps: float = 2.5
+    lat_accel_mps2: float = 1.5  # slows ahead of curves to sqrt(lat_accel / curvature)
+    wheelbase_m: float = 2.9  # the rig's vehicle (CARLA's Lincoln MKZ)
+    max_steer_deg: float = 70.0  # front-wheel angle at steer = 1 (CARLA's Lincoln MKZ)
+    lookahead_m: float = 2.5  # pure pursuit lookahead max(lookahead_m, lookahead_s * speed)
+    lookahead_s: float = 0.45
+    noise: bool = True  # the study's throttle and steering noisers
+
+
+@dataclass
 class LoaderConfig:
     """Data loading: camera layout, resizing, augmentation, batching."""
 
@@ -120,6 +135,9 @@ class ModelConfig:
     """Network choice and its hyper-parameters (both models share the backbone factory)."""
 
     name: str = "cvt"  # "cvt" | "unet"
+    # named bundle of deltas (MODEL_VARIANTS, applied by resolve() before the preset's and the user's keys):
+    # "study" = the study / official CVT (these defaults) | "fast" = the CPU-oriented choices (docs/models.md)
+    variant: str = "study"
     backbone: str = "efficientnet_b4"
     pretrained_file: str = ""  # local weights file for the backbone; empty: random init, never a download
     trajectory: str = "query"  # CVT trajectory conditioning: "query" (fuse into BEV queries) | "camera"
@@ -128,11 +146,15 @@ class ModelConfig:
     bev_query: int = 24  # CVT learned BEV query side (cells); decoder upsamples to the BEV grid
     unet_input_height: int = 192  # UNet: common size every camera image and the trajectory are resized to
     unet_input_width: int = 192
-    # backbone taps (bevbench/models/backbone.py indexing): 3 = stride 8 / 56 ch, 4 = stride 16 / 112 ch (B4);
-    # the official CVT's [2, 4] (stride 4 / 32 ch) costs +1.6 GFLOPs at 112x200: see docs/models.md
-    cvt_taps: list[int] = field(default_factory=lambda: [3, 4])  # one cross-view attention scale per tap
-    cvt_refine_blocks: int = 2  # ResNet bottlenecks after each scale's attention (iterative refinement)
-    decoder_channels: list[int] = field(default_factory=lambda: [64, 32, 16])  # CVT: one x2 upsampling each
+    # CVT input size: 0 x 0 = the camera images as the loader gives them (study: 256 x 144, no resize); else the
+    # CVT resizes them to this inside its forward (K stays in loader pixels; the UNet is not affected)
+    cvt_image_height: int = 0
+    cvt_image_width: int = 0
+    # backbone taps (bevbench/models/backbone.py indexing): official CVT 2 = stride 4 / 32 ch and 4 = stride 16 /
+    # 112 ch of EfficientNet-B4 (the fast variant taps 3 = stride 8 / 56 ch instead)
+    cvt_taps: list[int] = field(default_factory=lambda: [2, 4])  # one cross-view attention scale per tap
+    cvt_refine_blocks: int = 2  # ResNet bottlenecks after each scale's attention (official middle: [2, 2])
+    decoder_channels: list[int] = field(default_factory=lambda: [128, 128, 64])  # CVT: one x2 upsampling each
     unet_taps: list[int] = field(default_factory=lambda: [1, 2, 3, 5, 7])  # strides 2, 4, 8, 16, 32
     unet_decoder_channels: list[int] = field(default_factory=lambda: [256, 128, 64, 32, 16])  # deepest first
 
@@ -156,7 +178,10 @@ class TrainConfig:
     div_factor: float = 10.0
     final_div_factor: float = 10.0
     early_stopping: int = 0  # patience in epochs; 0 disables
-    threshold: float = 0.5
+    threshold: float = 0.5  # fixed IoU threshold on the sigmoid probability (the headline, as the study's tables)
+    # evaluation also selects one threshold per channel on this grid, on the validation routes (loader.val) only,
+    # and reports IoU at it on every split ({split}/iou_<channel>_valthr; docs/training.md)
+    threshold_grid: list[float] = field(default_factory=lambda: [round(0.05 * i, 2) for i in range(1, 20)])
     seed: int = 0
     accelerator: str = "auto"
     devices: str = "auto"
@@ -209,6 +234,7 @@ class RecordConfig:
     host: str = "localhost"
     port: int = 2000
     timeout_s: float = 20.0  # every server call, tick and sensor read
+    load_timeout_s: float = 120.0  # load_world / generate_opendrive_world (a cold load of a big map is slow)
     mode: str = "teleport"  # "teleport" (set_transform along the route) | "drive" (pure pursuit + PID)
     spacing_m: float = 2.0  # frame spacing of routes outside the generate splits (splits use the generator's)
     fixed_delta_s: float = 0.05  # synchronous-mode time step (s)
@@ -235,6 +261,7 @@ class Config:
     rig: list[CameraConfig] = field(default_factory=default_rig)
     town: TownConfig = field(default_factory=TownConfig)
     generate: GenerateConfig = field(default_factory=GenerateConfig)
+    drive: DriveConfig = field(default_factory=DriveConfig)
     loader: LoaderConfig = field(default_factory=LoaderConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -280,13 +307,39 @@ class Config:
         return cfg
 
 
-# Preset deltas from the defaults above (the defaults are the paper protocol).
+#: The config key naming a model variant.
+VARIANT_KEY = "model.variant"
+#: Named model variants: bundles of dotted-key deltas from the defaults (docs/models.md has what each costs and
+#: saves). ``study`` is the study / official CVT (the defaults); ``fast`` the CPU-oriented choices. Both affect
+#: the CVT only (the UNet resizes its input to ``model.unet_input_*`` whatever the variant).
+MODEL_VARIANTS: dict[str, dict[str, Any]] = {
+    "study": {},
+    "fast": {
+        "model.cvt_image_height": 112,  # the CVT resizes the 256 x 144 camera images to 200 x 112 (same aspect)
+        "model.cvt_image_width": 200,
+        "model.cvt_taps": [3, 4],  # stride 8 / 56 ch instead of the official stride 4 / 32 ch (4x fewer keys)
+        "model.decoder_channels": [64, 32, 16],  # instead of the official 128-128-64 (the 192 x 192 stage)
+    },
+}
+
+
+def variant_deltas(name: str) -> dict[str, Any]:
+    """Every key any variant sets, at variant ``name``'s value (the default where ``name`` leaves it alone).
+
+    So applying a variant over a config that already has another one (a sweep entry) fully replaces it.
+    """
+    if name not in MODEL_VARIANTS:
+        raise unknown_name(VARIANT_KEY, name, list(MODEL_VARIANTS))
+    defaults = Config().flat()
+    touched = sorted({key for deltas in MODEL_VARIANTS.values() for key in deltas})
+    return {**{key: defaults[key] for key in touched}, **copy.deepcopy(MODEL_VARIANTS[name])}
+
+
+# Preset deltas from the defaults above (the defaults are the paper protocol: the study's images, architecture
+# and schedule). A preset's ``model.variant`` picks a MODEL_VARIANTS bundle; its other keys apply on top of it.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
-        # camera images 256x144 are resized to 200x112 (same aspect) so the CVT meets 10 frames/s on 2 CPU
-        # cores (docs/models.md); override loader.image_height/width for the full-size input
-        "loader.image_height": 112,
-        "loader.image_width": 200,
+        "model.variant": "study",  # 256 x 144 camera images, official CVT scales and decoder, 50 epochs
     },
     "quick": {
         "generate.frames_train": 3600,
@@ -298,8 +351,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # cores) keep the six-model quick sweep, evaluation included, within 45 minutes
         "train.max_steps": 250,
         "loader.batch_size": 4,  # official CVT batch; twice the updates of 8 in the same CPU time
-        "loader.image_height": 112,
-        "loader.image_width": 200,
+        "model.variant": "fast",  # CPU-oriented CVT: 200 x 112 inside, stride-8 taps (docs/models.md)
         "bev.height": 96,
         "bev.width": 96,
         "bev.resolution": 0.4,
@@ -378,8 +430,14 @@ def _set_field(section: Any, name: str, value: Any, key: str) -> None:
 
 
 def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
-    """Set dotted keys (``"train.epochs": 3``) on a copy of ``cfg``; ``None`` values are ignored."""
+    """Set dotted keys (``"train.epochs": 3``) on a copy of ``cfg``; ``None`` values are ignored.
+
+    A ``model.variant`` key that changes the variant first applies the new variant's whole bundle
+    (:func:`variant_deltas`), then the other keys; naming the variant ``cfg`` already has changes nothing.
+    """
     cfg = copy.deepcopy(cfg)
+    if overrides.get(VARIANT_KEY) is not None and str(overrides[VARIANT_KEY]) != cfg.model.variant:
+        overrides = {**variant_deltas(str(overrides[VARIANT_KEY])), **overrides}
     for key, value in overrides.items():
         if value is None:
             continue
@@ -395,11 +453,17 @@ def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
 
 
 def resolve(preset: str = "paper", overrides: dict[str, Any] | None = None) -> Config:
-    """The full config: defaults, then the preset's deltas, then ``overrides`` (dotted keys)."""
+    """The full config: defaults, then the model variant's deltas, then the preset's other deltas, then
+    ``overrides`` (dotted keys). The variant is ``overrides["model.variant"]``, else the preset's, else the
+    default (``study``); explicit keys, the preset's or the user's, override the variant's values."""
     if preset not in PRESETS:
         raise unknown_name("preset", preset, list(PRESETS))
-    cfg = apply_overrides(Config(preset=preset), PRESETS[preset])
-    return apply_overrides(cfg, overrides or {})
+    deltas, overrides = dict(PRESETS[preset]), dict(overrides or {})
+    preset_variant, user_variant = deltas.pop(VARIANT_KEY, None), overrides.pop(VARIANT_KEY, None)
+    variant = next(v for v in (user_variant, preset_variant, Config().model.variant) if v is not None)
+    cfg = apply_overrides(Config(preset=preset), {VARIANT_KEY: variant})
+    cfg = apply_overrides(cfg, deltas)
+    return apply_overrides(cfg, overrides)
 
 
 def parse_set_args(items: list[str] | None) -> dict[str, str]:
@@ -413,22 +477,48 @@ def parse_set_args(items: list[str] | None) -> dict[str, str]:
     return out
 
 
-def parse_route_list(spec: str) -> list[tuple[str, int]]:
-    """``"Town01:01-09,Town02:00"`` -> ``[("Town01", 1), ..., ("Town02", 0)]``. ``;`` or ``,`` separate towns."""
-    out: list[tuple[str, int]] = []
+def _route_tokens(spec: str, field: str):
+    """Yield (town, token) of a route list spec (``;`` or ``,`` separate items; ``Town:`` sets the town)."""
     town = None
     for token in [t.strip() for t in spec.replace(";", ",").split(",") if t.strip()]:
         if ":" in token:
             town, token = token.split(":", 1)
+            town, token = town.strip(), token.strip()
         if town is None:
-            raise BevbenchError(f"route list {spec!r}: {token!r} has no town (expected Town:ids)", field="routes")
-        try:
-            if "-" in token:
-                a, b = token.split("-", 1)
-                ids = range(int(a), int(b) + 1)
-            else:
-                ids = [int(token)]
-        except ValueError as exc:
-            raise BevbenchError(f"route list {spec!r}: bad route id {token!r}", field="routes") from exc
-        out.extend((town, i) for i in ids)
+            raise BevbenchError(f"route list {spec!r}: {token!r} has no town (expected Town:ids)", field=field)
+        yield town, token
+
+
+def _route_ids(spec: str, token: str, field: str) -> list[int]:
+    try:
+        if "-" in token:
+            a, b = token.split("-", 1)
+            return list(range(int(a), int(b) + 1))
+        return [int(token)]
+    except ValueError as exc:
+        raise BevbenchError(f"route list {spec!r}: bad route id {token!r} (ids, ranges a-b or 'all')", field=field) from exc
+
+
+def parse_route_list(spec: str, available: dict[str, list[int]] | None = None, field: str = "routes") -> list[tuple[str, int]]:
+    """``"Town01:01-09,Town02:00"`` -> ``[("Town01", 1), ..., ("Town02", 0)]``. ``;`` or ``,`` separate towns.
+    ``Town02:all`` is every route of that town in ``available`` (town -> route ids), in id order."""
+    out: list[tuple[str, int]] = []
+    for town, token in _route_tokens(spec, field):
+        if token.lower() == "all":
+            if available is None or town not in available:
+                raise BevbenchError(f"route list {spec!r}: {town}:all needs the town's routes (none known here)", field=field)
+            out.extend((town, i) for i in sorted(set(available[town])))
+        else:
+            out.extend((town, i) for i in _route_ids(spec, token, field))
+    return out
+
+
+def route_list_towns(spec: str, field: str = "routes") -> dict[str, list[int] | None]:
+    """The towns a route list names and their route ids (None where it says ``all``)."""
+    out: dict[str, list[int] | None] = {}
+    for town, token in _route_tokens(spec, field):
+        if token.lower() == "all" or out.get(town, []) is None:
+            out[town] = None
+        else:
+            out.setdefault(town, []).extend(_route_ids(spec, token, field))
     return out

@@ -148,7 +148,10 @@ class BevDataModule(L.LightningDataModule):
         key = (spec, bool(train))
         if key in self._datasets:
             return self._datasets[key]
-        routes = parse_route_list(spec)
+        available: dict[str, list[int]] = {}
+        for t, r in fmt.list_routes(self.data_dir):  # for Town:all
+            available.setdefault(t, []).append(r)
+        routes = parse_route_list(spec, available, field=field)
         if not routes:
             raise BevbenchError(f"empty route list {spec!r}", field=field)
         manifest = self.manifest
