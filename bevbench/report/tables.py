@@ -4,6 +4,11 @@ Every table is a plain :class:`pandas.DataFrame` with one row per model label (`
 :data:`MODEL_ORDER`; the renderers turn it into Markdown, LaTeX (booktabs) or CSV with the best value of each
 column in bold. IoU values are fractions in [0, 1]. With several seeds per model a cell is the mean over
 seeds with its 95% confidence interval from the t-distribution (``mean ± half-width``).
+
+Helper columns are never displayed: ``<col> ci``, ``<col> n``, ``<col> frames`` and ``source``. Rows whose
+``source`` is ``study`` (the study's own values, :mod:`bevbench.report.reference`) are shown with the label in
+italics and never bold; columns ``<col> Δ`` (differences) are signed and blank where undefined; ``<col> thr``
+(thresholds) have two digits; neither is ever bold.
 """
 from __future__ import annotations
 
@@ -50,11 +55,12 @@ def mean_ci(values: Sequence[float], confidence: float = 0.95) -> tuple[float, f
     return mean, half, n
 
 
-def iou_table(runs: pd.DataFrame, split: str, confidence: float = 0.95) -> pd.DataFrame:
+def iou_table(runs: pd.DataFrame, split: str, confidence: float = 0.95, suffix: str = "") -> pd.DataFrame:
     """Per-channel IoU table of one split (paper Tables 2 and 3).
 
     ``runs`` has one row per child run with a ``label`` column and the summary metrics
-    ``metrics.{split}/iou_road|iou_lane|iou_route`` (as ``mlflow.search_runs`` returns them). Returns a frame
+    ``metrics.{split}/iou_road|iou_lane|iou_route`` (as ``mlflow.search_runs`` returns them; with ``suffix``,
+    e.g. ``_valthr``, the metrics ``iou_road{suffix}`` ... instead). Returns a frame
     indexed by label (paper order) with, per heading in :data:`IOU_COLUMNS`, the columns ``<Heading>``
     (mean), ``<Heading> ci`` (half-width, NaN with one seed) and ``<Heading> n`` (seeds with a value).
     """
@@ -63,7 +69,7 @@ def iou_table(runs: pd.DataFrame, split: str, confidence: float = 0.95) -> pd.Da
         sub = runs[runs["label"] == label]
         row: dict[str, object] = {"model": label}
         for heading, key in IOU_COLUMNS.items():
-            col = f"metrics.{split}/iou_{key}"
+            col = f"metrics.{split}/iou_{key}{suffix}"
             vals = sub[col].tolist() if col in sub.columns else []
             mean, half, n = mean_ci(vals, confidence)
             row[heading], row[f"{heading} ci"], row[f"{heading} n"] = mean, half, n
@@ -125,25 +131,33 @@ def _best_mask(values: pd.Series, higher_is_better: bool = True) -> pd.Series:
     return values.apply(lambda v: bool(np.isfinite(v) and np.isclose(v, best, rtol=0, atol=1e-12)))
 
 
-def _fmt(value: float, ci: float | None, digits: int, pm: str) -> str:
+def _fmt(value: float, ci: float | None, digits: int, pm: str, signed: bool = False) -> str:
     if value is None or not np.isfinite(value):
-        return "–"
-    text = f"{value:.{digits}f}"
+        return "" if signed else "–"
+    text = f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
     if ci is not None and np.isfinite(ci):
         text += f"{pm}{ci:.{digits}f}"
     return text
 
 
-def _cells(table: pd.DataFrame, columns: Sequence[str], digits: dict[str, int], pm: str, bold) -> list[list[str]]:
-    """Formatted cells (one list per row) of ``columns``, using ``<col> ci`` where present, best in bold."""
-    masks = {c: _best_mask(table[c], higher_is_better=not c.startswith("Params")) for c in columns}
+def _never_bold(column: str) -> bool:
+    return column.startswith("Params") or column.endswith((" Δ", " thr"))
+
+
+def _cells(table: pd.DataFrame, columns: Sequence[str], digits: dict[str, int], pm: str, bold, italic, escape=str) -> list[list[str]]:
+    """Formatted cells (one list per row: the label, escaped, then ``columns``), using ``<col> ci`` where present,
+    best in bold, study rows' labels in italics."""
+    study = table["source"].eq("study") if "source" in table.columns else pd.Series(False, index=table.index)
+    masks = {c: _best_mask(table.loc[~study, c], higher_is_better=True).reindex(table.index, fill_value=False) for c in columns}
     rows = []
-    for label in table.index:
-        row = [str(label)]
+    for i, label in enumerate(table.index):
+        name = escape(str(label))
+        row = [italic(name) if study.iloc[i] else name]
         for c in columns:
-            ci = table.at[label, f"{c} ci"] if f"{c} ci" in table.columns else None
-            text = _fmt(table.at[label, c], ci, digits.get(c, 3), pm)
-            if masks[c][label] and text != "–" and not c.startswith("Params"):
+            ci = table[f"{c} ci"].iloc[i] if f"{c} ci" in table.columns else None
+            default = 2 if c.endswith(" thr") else 3
+            text = _fmt(table[c].iloc[i], ci, digits.get(c, default), pm, signed=c.endswith(" Δ"))
+            if masks[c].iloc[i] and text not in ("–", "") and not _never_bold(c) and not study.iloc[i]:
                 text = bold(text)
             row.append(text)
         rows.append(row)
@@ -151,14 +165,14 @@ def _cells(table: pd.DataFrame, columns: Sequence[str], digits: dict[str, int], 
 
 
 def value_columns(table: pd.DataFrame) -> list[str]:
-    """The displayed columns of a table (without the ``ci`` / ``n`` / ``frames`` helpers)."""
-    return [c for c in table.columns if not c.endswith((" ci", " n", " frames"))]
+    """The displayed columns of a table (without the ``ci`` / ``n`` / ``frames`` / ``source`` helpers)."""
+    return [c for c in table.columns if not c.endswith((" ci", " n", " frames")) and c != "source"]
 
 
 def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None, digits: dict[str, int] | None = None) -> str:
     """GitHub Markdown table; the best value of each column in bold; ``mean ± ci`` where the CI is known."""
     columns = list(columns or value_columns(table))
-    rows = _cells(table, columns, digits or {}, " ± ", lambda t: f"**{t}**")
+    rows = _cells(table, columns, digits or {}, " ± ", lambda t: f"**{t}**", lambda t: f"*{t}*")
     head = ["Model", *columns]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * len(columns)) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -166,7 +180,7 @@ def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None, digit
 
 
 def _tex_escape(text: str) -> str:
-    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#")):
+    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#"), ("Δ", r"$\Delta$")):
         text = text.replace(a, b)
     return text
 
@@ -180,7 +194,7 @@ def to_latex(
 ) -> str:
     """LaTeX ``table`` with a booktabs ``tabular`` (``\\toprule``/``\\midrule``/``\\bottomrule``), best in bold."""
     columns = list(columns or value_columns(table))
-    rows = _cells(table, columns, digits or {}, r" $\pm$ ", lambda t: rf"\textbf{{{t}}}")
+    rows = _cells(table, columns, digits or {}, r" $\pm$ ", lambda t: rf"\textbf{{{t}}}", lambda t: rf"\textit{{{t}}}", _tex_escape)
     lines = [r"\begin{table}[t]", r"\centering"]
     if caption:
         lines.append(rf"\caption{{{_tex_escape(caption)}}}")
@@ -192,7 +206,7 @@ def to_latex(
         " & ".join(["Model", *[_tex_escape(c) for c in columns]]) + r" \\",
         r"\midrule",
     ]
-    lines += [" & ".join([_tex_escape(r[0]), *r[1:]]) + r" \\" for r in rows]
+    lines += [" & ".join(r) + r" \\" for r in rows]
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
     return "\n".join(lines) + "\n"
 
