@@ -1,0 +1,494 @@
+"""The study's claims checked on a sweep: the findings scorecard (``## Findings`` in ``report.md``, ``findings``
+in ``report.json``).
+
+Every finding is a list of *comparisons* ``A > B`` (or ``A ≥ B``) between two numbers of the sweep. A number is
+a mean over seeds (one value per child run of a model, i.e. per seed) with the half-width ``h`` of its 95%
+t-interval (:func:`bevbench.report.tables.mean_ci`; ``h = 0`` with one seed). A comparison
+
+* *holds* when ``A > B`` (``A ≥ B``) on the means, and *fails* otherwise, **unless** one side has several seeds
+  and the intervals ``[A - hA, A + hA]`` and ``[B - hB, B + hB]`` overlap (and are not both of zero width, i.e.
+  identical values): then it *overlaps*;
+* where ``B`` is scaled or shifted (``1.5 × loss``, ``IoU - 0.01``) the interval is scaled or shifted with it;
+* quantities derived from several runs (differences, means over layouts) are formed per seed, on the seeds
+  the runs share, and the mean / interval is taken over those per-seed values.
+
+A finding is **reproduced** when all its comparisons hold, **not reproduced** when any fails, **inconclusive**
+when none fails but some overlap, and **not checked** when the sweep lacks every run or metric it needs (which
+ones is noted). Verdicts are given at the fixed threshold (metrics ``<town>/iou_<ch>``), at the
+validation-selected thresholds (``<town>/iou_<ch>_valthr``; "thresholds absent" when no run carries them), and
+on the study's own numbers (:mod:`bevbench.report.reference`) where the claim can be computed from its tables.
+Run names are ``{model}-{loss}-{n}cam``; "pairs" match a UNet with the CVT of the same loss and cameras.
+
+F1  Town02, every CVT (model ``cvt``) beats every UNet on road and on trajectory (``route``): one comparison
+    ``CVT > UNet`` per CVT model x UNet model x channel.
+F2  The best UNet beats the best CVT on lanes, in Town01 and in Town02: the family's best model is the one with
+    the highest mean lane IoU; one comparison ``UNet > CVT`` per town.
+F3  UNet loses more road IoU than CVT from Town01 to Town02: per run, ``drop = Town01 road - Town02 road``; per
+    pair one comparison ``drop(UNet) > drop(CVT)``.
+F4  At the end of training UNet's Town01 validation loss is well above CVT's while its training loss is lower:
+    the last logged ``val/loss`` and ``train/loss`` (``train/loss_step`` where a pair lacks ``train/loss``) of
+    each run; per pair ``val(UNet) > 1.5 × val(CVT)`` ("well above" = at least +50%; the study reports +156%)
+    and ``train(CVT) > train(UNet)``. Losses do not depend on the threshold: the same verdict at both.
+F5  Per segment type, CVT beats UNet on turns and junctions and UNet's best relative result is on straights,
+    on the report's town: per run and segment type the mean over the channels of the mean per-frame IoU (as the
+    segments table); per pair ``CVT > UNet`` on ``turn`` and on ``junction``, and
+    ``(UNet - CVT) on straight > (UNet - CVT) on s`` for every other segment type ``s`` present. Per-frame IoU
+    exists at the fixed threshold only, so there is no val-selected verdict.
+F6  With L1, CVT is at least as good on Town02 road as with focal loss, mean over the camera layouts: the layouts
+    ``n`` with both ``cvt-l1-{n}cam`` and ``cvt-focal-{n}cam``; per seed the mean over those layouts; one
+    comparison ``L1 ≥ focal - 0.01`` ("at least as good" = not worse by more than the margin 0.01 IoU).
+F7  4 cameras do not beat 3 cameras at the same training budget, on mean IoU (the mean of road, trajectory and
+    lane per run): per model and loss with both ``-4cam`` and ``-3cam`` runs, in Town01 and Town02, one
+    comparison ``3cam + 0.01 ≥ 4cam``. Pairs whose ``train.max_steps`` / ``train.epochs`` /
+    ``train.batch_size`` params differ are left out (noted).
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import pandas as pd
+
+from bevbench.report.reference import VAL_LOSS_EXCESS, study_runs
+from bevbench.report.tables import mean_ci, order_models
+
+REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE, NOT_CHECKED = "reproduced", "not reproduced", "inconclusive", "not checked"
+HOLDS, FAILS, OVERLAP = "holds", "fails", "overlap"
+TRAIN_TOWN, TEST_TOWN = "Town01", "Town02"
+#: "Well above" in F4: UNet's final validation loss at least this many times CVT's.
+WELL_ABOVE = 1.5
+#: IoU margin of "at least as good" (F6) and "do not beat" (F7).
+MARGIN = 0.01
+VALTHR = "_valthr"
+#: report.md lists every comparison of a finding up to this many, else only the telling ones.
+MAX_LISTED = 8
+BUDGET_PARAMS = ("train.max_steps", "train.epochs", "train.batch_size")
+_NAME = re.compile(r"^(?P<model>[a-z0-9]+)-(?P<loss>[a-z0-9]+)-(?P<cams>\d+)cam$")
+_CHANNEL = {"road": "road", "route": "trajectory", "lane": "lane"}
+
+
+# ----------------------------------------------------------------------------------------------- comparisons
+@dataclass(frozen=True)
+class Stat:
+    """A mean over seeds, the half-width of its 95% interval (NaN with one value) and the number of values."""
+
+    mean: float
+    half: float
+    n: int
+
+    @classmethod
+    def of(cls, values: Iterable[float]) -> "Stat":
+        return cls(*mean_ci(list(values)))
+
+    @property
+    def ok(self) -> bool:
+        return self.n > 0 and math.isfinite(self.mean)
+
+    def bounds(self) -> tuple[float, float]:
+        h = self.half if math.isfinite(self.half) else 0.0
+        return self.mean - h, self.mean + h
+
+    def affine(self, factor: float = 1.0, offset: float = 0.0) -> "Stat":
+        return Stat(self.mean * factor + offset, self.half * abs(factor), self.n)
+
+    def text(self) -> str:
+        ci = f" ± {self.half:.3f}" if math.isfinite(self.half) else ""
+        return f"{self.mean:.3f}{ci}" + (f", {self.n} seeds" if self.n > 1 else "")
+
+
+def judge(a: Stat, b: Stat, strict: bool = True) -> str:
+    """``holds`` / ``fails`` / ``overlap`` for the claim ``a > b`` (``a ≥ b`` when not ``strict``): module docstring."""
+    (alo, ahi), (blo, bhi) = a.bounds(), b.bounds()
+    if (a.n > 1 or b.n > 1) and (ahi > alo or bhi > blo) and alo <= bhi and blo <= ahi:
+        return OVERLAP
+    return HOLDS if (a.mean > b.mean if strict else a.mean >= b.mean) else FAILS
+
+
+@dataclass(frozen=True)
+class Check:
+    """One comparison ``a > b`` (``relation`` ">" or "≥") of a finding, with what it is about and a note."""
+
+    what: str
+    a_name: str
+    a: Stat
+    relation: str
+    b_name: str
+    b: Stat
+    note: str = ""
+
+    @property
+    def outcome(self) -> str:
+        return judge(self.a, self.b, strict=self.relation == ">")
+
+    def text(self) -> str:
+        note = f"; {self.note}" if self.note else ""
+        return f"{self.what}: {self.a_name} ({self.a.text()}) {self.relation} {self.b_name} ({self.b.text()}): {self.outcome}{note}"
+
+    @property
+    def margin(self) -> float:
+        return self.a.mean - self.b.mean
+
+    def to_dict(self) -> dict[str, Any]:
+        side = lambda s: {"mean": _num(s.mean), "ci": _num(s.half), "n": s.n}  # noqa: E731
+        return {"what": self.what, "a": self.a_name, "a_value": side(self.a), "relation": self.relation, "b": self.b_name,
+                "b_value": side(self.b), "outcome": self.outcome, "note": self.note}
+
+
+def _num(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+@dataclass
+class Outcome:
+    """The verdict of a finding under one set of numbers, its comparisons and notes (missing data ...)."""
+
+    verdict: str
+    checks: list[Check] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @classmethod
+    def conclude(cls, checks: list[Check], notes: list[str]) -> "Outcome":
+        outcomes = [c.outcome for c in checks]
+        verdict = (NOT_CHECKED if not checks else NOT_REPRODUCED if FAILS in outcomes else INCONCLUSIVE if OVERLAP in outcomes else REPRODUCED)
+        return cls(verdict, checks, list(dict.fromkeys(notes)))
+
+    def tally(self) -> str:
+        if not self.checks:
+            return "; ".join(self.notes) or "no comparison"
+        counts = {o: sum(c.outcome == o for c in self.checks) for o in (HOLDS, FAILS, OVERLAP)}
+        n = len(self.checks)
+        return f"{counts[HOLDS]} of {n} comparison{'s hold' if n > 1 else ' holds'}" + "".join(f", {counts[o]} {o}" for o in (FAILS, OVERLAP) if counts[o])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"verdict": self.verdict, "checks": [c.to_dict() for c in self.checks], "notes": self.notes}
+
+
+@dataclass
+class Finding:
+    """One claim of the study and its verdicts: at 0.5 (``fixed``), at the val-selected thresholds (``valthr``,
+    None when the runs carry none) and on the study's own numbers (``study``)."""
+
+    id: str
+    claim: str
+    study_says: str
+    fixed: Outcome
+    valthr: Outcome | None
+    study: Outcome
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "claim": self.claim, "study_says": self.study_says, "fixed": self.fixed.to_dict(),
+                "valthr": None if self.valthr is None else self.valthr.to_dict(), "study": self.study.to_dict()}
+
+
+# ----------------------------------------------------------------------------------------------- sweep access
+@dataclass
+class Inputs:
+    """What the findings read: the sweep's ``runs`` (or :func:`bevbench.report.reference.study_runs`), the
+    per-frame IoU of the report's ``town`` (None for the study) and the metric suffix ("" or ``_valthr``)."""
+
+    runs: pd.DataFrame
+    per_frame: pd.DataFrame | None
+    town: str
+    suffix: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    def family(self, model: str) -> list[str]:
+        return order_models(self.runs.loc[self.runs["model"] == model, "label"])
+
+    def by_seed(self, label: str, column: str) -> pd.Series:
+        """The values of ``column`` of ``label``'s runs, one per seed (finite only)."""
+        if column not in self.runs.columns:
+            return pd.Series(dtype=float)
+        sub = self.runs[self.runs["label"] == label]
+        return pd.to_numeric(sub[column], errors="coerce").groupby(sub["seed"]).mean().dropna()
+
+    def iou(self, label: str, town: str, key: str) -> pd.Series:
+        return self.by_seed(label, f"metrics.{town}/iou_{key}{self.suffix}")
+
+    def stat(self, series: pd.Series, what: str) -> Stat | None:
+        """``Stat`` of the per-seed ``series``, or None (and a note naming ``what``) when it is empty."""
+        s = Stat.of(series)
+        if not s.ok:
+            self.notes.append(f"no {what}")
+            return None
+        return s
+
+    def pairs(self, model_a: str, model_b: str, vary: str = "model") -> list[tuple[str, str]]:
+        """(``a``, ``b``) labels named ``{model}-{loss}-{n}cam``: ``vary="model"`` pairs ``model_a`` with
+        ``model_b`` at the same loss and cameras; ``vary="cams"`` pairs ``-{model_a}cam`` with ``-{model_b}cam``
+        of the same model and loss."""
+        labels = set(self.runs["label"])
+        out = []
+        for a in order_models(labels):
+            m = _NAME.match(a)
+            if not m:
+                continue
+            if vary == "model" and m["model"] == model_a:
+                b = f"{model_b}-{m['loss']}-{m['cams']}cam"
+            elif vary == "cams" and m["cams"] == model_a:
+                b = f"{m['model']}-{m['loss']}-{model_b}cam"
+            else:
+                continue
+            if b in labels:
+                out.append((a, b))
+        return out
+
+
+def _mean_iou(inp: Inputs, label: str, town: str) -> pd.Series:
+    parts = [inp.iou(label, town, k) for k in ("road", "lane", "route")]
+    return pd.concat(parts, axis=1).dropna().mean(axis=1)
+
+
+# ----------------------------------------------------------------------------------------------- the claims
+def f1(inp: Inputs) -> Outcome:
+    checks = []
+    cvts, unets = inp.family("cvt"), inp.family("unet")
+    if not cvts or not unets:
+        return Outcome.conclude([], [f"the sweep needs CVT and UNet runs (has CVT: {len(cvts)}, UNet: {len(unets)})"])
+    for key in ("road", "route"):
+        for c in cvts:
+            for u in unets:
+                a = inp.stat(inp.iou(c, TEST_TOWN, key), f"{TEST_TOWN}/iou_{key}{inp.suffix} of {c}")
+                b = inp.stat(inp.iou(u, TEST_TOWN, key), f"{TEST_TOWN}/iou_{key}{inp.suffix} of {u}")
+                if a and b:
+                    checks.append(Check(f"{TEST_TOWN} {_CHANNEL[key]}", c, a, ">", u, b, f"{a.mean - b.mean:+.3f}"))
+    return Outcome.conclude(checks, inp.notes)
+
+
+def f2(inp: Inputs) -> Outcome:
+    checks = []
+    for town in (TRAIN_TOWN, TEST_TOWN):
+        best = {}
+        for model in ("unet", "cvt"):
+            stats = {m: Stat.of(inp.iou(m, town, "lane")) for m in inp.family(model)}
+            stats = {m: s for m, s in stats.items() if s.ok}
+            if stats:
+                best[model] = max(stats.items(), key=lambda kv: kv[1].mean)
+            else:
+                inp.notes.append(f"no {town}/iou_lane{inp.suffix} of any {model.upper()} run")
+        if len(best) == 2:
+            (u, a), (c, b) = best["unet"], best["cvt"]
+            checks.append(Check(f"{town} lane, best of each family", u, a, ">", c, b, f"{a.mean - b.mean:+.3f}"))
+    return Outcome.conclude(checks, inp.notes)
+
+
+def f3(inp: Inputs) -> Outcome:
+    checks = []
+    for u, c in inp.pairs("unet", "cvt"):
+        drops = {m: inp.iou(m, TRAIN_TOWN, "road") - inp.iou(m, TEST_TOWN, "road") for m in (u, c)}
+        a = inp.stat(drops[u].dropna(), f"Town01 and Town02 road IoU{inp.suffix} of {u}")
+        b = inp.stat(drops[c].dropna(), f"Town01 and Town02 road IoU{inp.suffix} of {c}")
+        if a and b:
+            checks.append(Check(f"road drop {TRAIN_TOWN} → {TEST_TOWN}", u, a, ">", c, b))
+    if not checks and not inp.notes:
+        inp.notes.append("no UNet/CVT pair of the same loss and cameras")
+    return Outcome.conclude(checks, inp.notes)
+
+
+def f4(inp: Inputs) -> Outcome:
+    checks = []
+    for u, c in inp.pairs("unet", "cvt"):
+        val = {m: inp.stat(inp.by_seed(m, "metrics.val/loss"), f"val/loss of {m}") for m in (u, c)}
+        if val[u] and val[c]:
+            excess = val[u].mean / val[c].mean - 1.0 if val[c].mean else math.nan
+            checks.append(Check("final Town01 validation loss", u, val[u], ">", f"{WELL_ABOVE:g} × {c}", val[c].affine(WELL_ABOVE),
+                                f"UNet {excess:+.0%} vs CVT (study {VAL_LOSS_EXCESS:+.0%})"))
+        key = "metrics.train/loss" if all(len(inp.by_seed(m, "metrics.train/loss")) for m in (u, c)) else "metrics.train/loss_step"
+        train = {m: inp.stat(inp.by_seed(m, key), f"train/loss or train/loss_step of {m}") for m in (u, c)}
+        if train[u] and train[c]:
+            checks.append(Check(f"final training loss ({key[len('metrics.'):]})", c, train[c], ">", u, train[u],
+                                f"UNet {train[u].mean / train[c].mean - 1.0:+.0%} vs CVT" if train[c].mean else ""))
+    if not checks and not inp.notes:
+        inp.notes.append("no UNet/CVT pair of the same loss and cameras")
+    return Outcome.conclude(checks, inp.notes)
+
+
+def f5(inp: Inputs) -> Outcome:
+    pf = inp.per_frame
+    if inp.suffix:
+        return Outcome.conclude([], ["per-frame IoU is logged at the fixed threshold only"])
+    if pf is None or pf.empty:
+        return Outcome.conclude([], [f"no per-frame IoU of {inp.town}"])
+    cols = [f"iou_{k}" for k in ("road", "lane", "route")]
+    # per run (label, seed) and segment type: mean over frames per channel, then over the channels
+    table = pf.groupby(["label", "seed", "segment"])[cols].mean().mean(axis=1).unstack("segment")
+    present = [s for s in ("straight", "turn", "junction") if s in table.columns]
+    others = sorted(set(table.columns) - set(present))
+    segs = present + others
+
+    def seg(label: str, s: str) -> pd.Series:
+        return table.loc[label, s].dropna() if label in table.index.get_level_values(0) else pd.Series(dtype=float)
+
+    checks = []
+    for u, c in inp.pairs("unet", "cvt"):
+        for s in ("turn", "junction"):
+            if s not in segs:
+                inp.notes.append(f"no {s} frames in {inp.town}")
+                continue
+            a, b = inp.stat(seg(c, s), f"per-frame IoU of {c} on {s}"), inp.stat(seg(u, s), f"per-frame IoU of {u} on {s}")
+            if a and b:
+                checks.append(Check(f"{inp.town} {s}, mean IoU", c, a, ">", u, b, f"{a.mean - b.mean:+.3f}"))
+        if "straight" not in segs:
+            inp.notes.append(f"no straight frames in {inp.town}")
+            continue
+        rel = {s: (seg(u, s) - seg(c, s)).dropna() for s in segs}
+        a = inp.stat(rel["straight"], f"per-frame IoU of {u} and {c} on straight")
+        for s in segs:
+            b = inp.stat(rel[s], f"per-frame IoU of {u} and {c} on {s}") if s != "straight" else None
+            if a and b:
+                checks.append(Check(f"{inp.town} {u} − {c}, mean IoU", "on straight", a, ">", f"on {s}", b))
+    if not inp.pairs("unet", "cvt"):
+        inp.notes.append("no UNet/CVT pair of the same loss and cameras")
+    return Outcome.conclude(checks, inp.notes)
+
+
+def f6(inp: Inputs) -> Outcome:
+    layouts = [n for n in sorted({int(_NAME.match(lb)["cams"]) for lb in inp.family("cvt") if _NAME.match(lb)})
+               if {f"cvt-l1-{n}cam", f"cvt-focal-{n}cam"} <= set(inp.runs["label"])]
+    if not layouts:
+        return Outcome.conclude([], ["no camera layout with both cvt-l1 and cvt-focal runs"])
+    per = {loss: pd.concat([inp.iou(f"cvt-{loss}-{n}cam", TEST_TOWN, "road") for n in layouts], axis=1).dropna().mean(axis=1) for loss in ("l1", "focal")}
+    where = ", ".join(f"{n} cams" for n in layouts)
+    a = inp.stat(per["l1"], f"{TEST_TOWN}/iou_road{inp.suffix} of every cvt-l1 layout")
+    b = inp.stat(per["focal"], f"{TEST_TOWN}/iou_road{inp.suffix} of every cvt-focal layout")
+    checks = []
+    if a and b:
+        checks.append(Check(f"{TEST_TOWN} road, CVT, mean over {where}", "L1", a, "≥", f"focal − {MARGIN:g}", b.affine(1.0, -MARGIN),
+                            f"L1 − focal {a.mean - b.mean:+.4f}"))
+    return Outcome.conclude(checks, inp.notes)
+
+
+def _budget(inp: Inputs, a: str, b: str) -> str:
+    """'' when runs ``a`` and ``b`` have the same training budget params (or none logged), else what differs."""
+    diffs = []
+    for key in BUDGET_PARAMS:
+        col = f"params.{key}"
+        if col in inp.runs.columns:
+            vals = [set(inp.runs.loc[inp.runs["label"] == m, col].dropna().astype(str)) for m in (a, b)]
+            if vals[0] and vals[1] and vals[0] != vals[1]:
+                diffs.append(f"{key} {'/'.join(sorted(vals[0]))} vs {'/'.join(sorted(vals[1]))}")
+    return ", ".join(diffs)
+
+
+def f7(inp: Inputs) -> Outcome:
+    checks = []
+    pairs = inp.pairs("4", "3", vary="cams")
+    if not pairs:
+        inp.notes.append("no model with both 4- and 3-camera runs of the same loss")
+    for four, three in pairs:
+        differ = _budget(inp, four, three)
+        if differ:
+            inp.notes.append(f"{four} vs {three} left out: training budgets differ ({differ})")
+            continue
+        for town in (TRAIN_TOWN, TEST_TOWN):
+            a = inp.stat(_mean_iou(inp, three, town), f"{town} IoU{inp.suffix} of {three}")
+            b = inp.stat(_mean_iou(inp, four, town), f"{town} IoU{inp.suffix} of {four}")
+            if a and b:
+                checks.append(Check(f"{town} mean IoU", f"{three} + {MARGIN:g}", a.affine(1.0, MARGIN), "≥", four, b,
+                                    f"4 − 3 cameras {b.mean - a.mean:+.4f}"))
+    return Outcome.conclude(checks, inp.notes)
+
+
+#: (id, claim, what the study says, check function, uses IoU thresholds)
+CLAIMS: tuple[tuple[str, str, str, Callable[[Inputs], Outcome], bool], ...] = (
+    ("F1", "every CVT beats every UNet on road and on trajectory in Town02", "Table 3", f1, True),
+    ("F2", "the best UNet beats the best CVT on lanes (Town01 and Town02)", "Tables 2 and 3", f2, True),
+    ("F3", "UNet loses more road IoU than CVT from Town01 to Town02", "Tables 2 and 3", f3, True),
+    ("F4", f"at the end of training UNet's Town01 validation loss is well above CVT's (≥ {WELL_ABOVE:g}×) while its "
+           "training loss is lower", f"loss curves: UNet's validation loss {VAL_LOSS_EXCESS:+.0%}", f4, False),
+    ("F5", "CVT beats UNet on turns and junctions; UNet's best relative result is on straights", "claimed, no numbers", f5, False),
+    ("F6", f"with L1, CVT is at least as good on Town02 road as with focal loss (mean over camera layouts, margin {MARGIN:g})",
+     "Table 3", f6, True),
+    ("F7", f"4 cameras do not beat 3 cameras at the same training budget (mean IoU, margin {MARGIN:g})", "Tables 2 and 3", f7, True),
+)
+
+
+def has_valthr(runs: pd.DataFrame) -> bool:
+    """True when some run carries a ``*_valthr`` IoU metric."""
+    cols = [c for c in runs.columns if c.startswith("metrics.") and c.endswith(VALTHR)]
+    return any(runs[c].notna().any() for c in cols)
+
+
+def scorecard(runs: pd.DataFrame, per_frame: pd.DataFrame | None, town: str) -> list[Finding]:
+    """Every finding of :data:`CLAIMS` on the sweep's ``runs`` (and ``per_frame`` IoU of ``town`` for F5)."""
+    valthr = has_valthr(runs)
+    study = study_runs()
+    out = []
+    for fid, claim, says, check, thresholded in CLAIMS:
+        fixed = check(Inputs(runs, per_frame, town))
+        if not valthr:
+            vt = None
+        elif thresholded or fid == "F5":
+            vt = check(Inputs(runs, per_frame, town, VALTHR))
+        else:  # the losses do not depend on the threshold
+            vt = Outcome(fixed.verdict, fixed.checks, [*fixed.notes, "threshold-free: the same comparisons as at 0.5"])
+        ref = check(Inputs(study, None, town)) if thresholded else Outcome(NOT_CHECKED, [], ["the study gives the claim, not the numbers"])
+        out.append(Finding(fid, claim, says, fixed, vt, ref))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- rendering
+def _cell(outcome: Outcome | None, bold: bool = False) -> str:
+    if outcome is None:
+        return "thresholds absent"
+    if outcome.verdict == NOT_CHECKED:
+        return "–"
+    return f"**{outcome.verdict}**" if bold else outcome.verdict
+
+
+def to_markdown(findings: list[Finding], fixed_threshold: float = 0.5) -> str:
+    """The ``## Findings`` section: the scorecard table, then the comparisons behind each verdict."""
+    lines = [
+        "## Findings",
+        "",
+        "The study's claims checked on this sweep. A comparison holds or fails on the means; where a model has "
+        "several seeds and the two 95% intervals overlap it is *overlap*. A finding is reproduced when every "
+        "comparison holds, not reproduced when one fails, inconclusive when none fails but some overlap; "
+        "`–` where the sweep lacks the numbers. \"The study\" is the same check on the study's own tables. "
+        "The rules of each finding are in docs/report.md.",
+        "",
+        f"| | Claim | The study | at {fixed_threshold:g} | at val-selected thresholds |",
+        "|:---|:---|:---|:---|:---|",
+    ]
+    for f in findings:
+        study = f"{f.study_says}: {f.study.verdict}" if f.study.verdict != NOT_CHECKED else f.study_says
+        lines.append(f"| {f.id} | {f.claim} | {study} | {_cell(f.fixed, bold=True)} | {_cell(f.valthr)} |")
+    if all(f.valthr is None for f in findings):
+        lines += ["", "The runs carry no `_valthr` IoU (evaluated before threshold selection): thresholds absent."]
+    lines += ["", "### The numbers behind each verdict", "",
+              f"Comparisons as `A (mean ± 95% half-width) > B`; with more than {MAX_LISTED} only those that do not hold and "
+              "the closest that do are listed (all of them are in report.json).", ""]
+    for f in findings:
+        lines.append(f"**{f.id}** {f.claim}.")
+        lines.append("")
+        for name, outcome in ((f"at {fixed_threshold:g}", f.fixed), ("at val-selected thresholds", f.valthr), ("on the study's numbers", f.study)):
+            if outcome is None:
+                continue
+            lines.append(f"- {name}: **{outcome.verdict}** ({outcome.tally()})")
+            if outcome is f.study:
+                continue  # the study's numbers are in the IoU table
+            lines += [f"  - {c.text()}" for c in _listed(outcome.checks)]
+            if outcome.checks:
+                lines += [f"  - note: {n}" for n in outcome.notes]
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def _listed(checks: list[Check]) -> list[Check]:
+    """All ``checks`` when few, else those that do not hold and the two closest that do (in their order)."""
+    if len(checks) <= MAX_LISTED:
+        return checks
+    keep = {id(c) for c in checks if c.outcome != HOLDS}
+    keep |= {id(c) for c in sorted((c for c in checks if c.outcome == HOLDS), key=lambda c: c.margin)[:2]}
+    return [c for c in checks if id(c) in keep]
+
+
+def to_json(findings: list[Finding]) -> list[dict[str, Any]]:
+    return [f.to_dict() for f in findings]
+
+
+def verdicts(findings: list[Finding]) -> dict[str, dict[str, str | None]]:
+    """{id: {"fixed": verdict, "valthr": verdict or None, "study": verdict}} (for tests and summaries)."""
+    return {f.id: {"fixed": f.fixed.verdict, "valthr": None if f.valthr is None else f.valthr.verdict, "study": f.study.verdict} for f in findings}
