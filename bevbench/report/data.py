@@ -21,6 +21,9 @@ SWEEP_TAG = "bevbench.sweep"
 #: Where a child's per-frame IoU table of one split lives among its artifacts.
 PER_FRAME_ARTIFACT = "eval/{split}/per_frame.parquet"
 PER_FRAME_COLUMNS = ("town", "route", "frame", "segment", "iou_road", "iou_lane", "iou_route")
+#: Where a child's dataset-level IoU at each threshold of a fixed grid on one split lives (``bevbench evaluate``).
+THRESHOLD_ARTIFACT = "eval/{split}/iou_vs_threshold.csv"
+THRESHOLD_COLUMNS = ("threshold", "road", "lane", "route")
 
 
 def tracking_uri(uri: str | None = None) -> str:
@@ -171,27 +174,46 @@ def download_artifact(sweep: Sweep, run_id: str, path: str, dst: str | Path | No
     return Path(local) if Path(local).exists() else None
 
 
+def _stacked(sweep: Sweep, artifact: str, columns: tuple[str, ...], read, cache_dir: str | Path | None) -> pd.DataFrame:
+    """Every child's table ``artifact`` (read with ``read``), stacked, with ``label``, ``model``, ``seed``,
+    ``run_id`` added; children without it are left out; a table lacking ``columns`` is a :class:`BevbenchError`."""
+    frames = []
+    for _, row in sweep.runs.iterrows():
+        local = download_artifact(sweep, row["run_id"], artifact, Path(cache_dir or tempfile.mkdtemp()) / row["run_id"])
+        if local is None:
+            continue
+        try:
+            df = read(local)
+        except (ValueError, OSError) as exc:
+            raise BevbenchError(f"unreadable table ({exc})", path=f"runs:/{row['run_id']}/{artifact}") from exc
+        missing = [c for c in columns if c not in df.columns]
+        if missing:
+            raise BevbenchError(f"table lacks columns {missing}", path=f"runs:/{row['run_id']}/{artifact}")
+        frames.append(df.assign(label=row["label"], model=row["model"], seed=row["seed"], run_id=row["run_id"]))
+    if not frames:
+        return pd.DataFrame(columns=[*columns, "label", "model", "seed", "run_id"])
+    return pd.concat(frames, ignore_index=True)
+
+
 def per_frame(sweep: Sweep, split: str, cache_dir: str | Path | None = None) -> pd.DataFrame:
     """Every child's per-frame IoU on ``split``, stacked, with ``label``, ``model``, ``seed``, ``run_id`` added.
 
     Children without the artifact are left out (the report names them). Columns: PER_FRAME_COLUMNS + those.
     """
-    frames = []
-    for _, row in sweep.runs.iterrows():
-        local = download_artifact(sweep, row["run_id"], PER_FRAME_ARTIFACT.format(split=split), Path(cache_dir or tempfile.mkdtemp()) / row["run_id"])
-        if local is None:
-            continue
-        df = pd.read_parquet(local)
-        missing = [c for c in PER_FRAME_COLUMNS if c not in df.columns]
-        if missing:
-            raise BevbenchError(f"per-frame table lacks columns {missing}", path=f"runs:/{row['run_id']}/{PER_FRAME_ARTIFACT.format(split=split)}")
-        df = df.assign(label=row["label"], model=row["model"], seed=row["seed"], run_id=row["run_id"])
-        frames.append(df)
-    if not frames:
-        return pd.DataFrame(columns=[*PER_FRAME_COLUMNS, "label", "model", "seed", "run_id"])
-    out = pd.concat(frames, ignore_index=True)
-    out["route"] = out["route"].astype(int)
-    out["frame"] = out["frame"].astype(int)
+    out = _stacked(sweep, PER_FRAME_ARTIFACT.format(split=split), PER_FRAME_COLUMNS, pd.read_parquet, cache_dir)
+    if len(out):
+        out["route"] = out["route"].astype(int)
+        out["frame"] = out["frame"].astype(int)
+    return out
+
+
+def threshold_curves(sweep: Sweep, split: str, cache_dir: str | Path | None = None) -> pd.DataFrame:
+    """Every child's dataset-level IoU against the threshold on ``split`` (artifact :data:`THRESHOLD_ARTIFACT`,
+    columns :data:`THRESHOLD_COLUMNS`), stacked like :func:`per_frame`; empty for runs evaluated before the
+    evaluation logged it."""
+    out = _stacked(sweep, THRESHOLD_ARTIFACT.format(split=split), THRESHOLD_COLUMNS, pd.read_csv, cache_dir)
+    for c in THRESHOLD_COLUMNS:
+        out[c] = pd.to_numeric(out[c], errors="coerce")
     return out
 
 

@@ -1,5 +1,5 @@
 """Figures of a sweep report (matplotlib; :mod:`bevbench.report.build` selects the Agg backend, notebooks keep theirs): inference grid, loss curves, IoU along a route with the town
-map, IoU per segment type, speed against accuracy.
+map, IoU per segment type, speed against accuracy, IoU against the threshold.
 
 Every function returns a :class:`matplotlib.figure.Figure`; :func:`save_png` writes it atomically. Colours
 are shared across figures: BEV channels (:data:`CHANNEL_COLORS`), segment types (:data:`SEGMENT_COLORS`) and
@@ -309,4 +309,36 @@ def speed_accuracy(table: pd.DataFrame, device: str = "cpu"):
     ax.grid(alpha=0.3)
     ax.legend(title="model (parameters)", loc="best", fontsize=9)
     ax.set_title("Speed against accuracy (marker area ~ parameters)")
+    return fig
+
+
+def iou_threshold(curves: pd.DataFrame, selected: pd.DataFrame, fixed: float = 0.5, title: str = ""):
+    """Dataset-level IoU against the threshold, one panel per channel, one line per model; the fixed threshold
+    as a dashed vertical line and each model's validation-selected threshold as a diamond on its curve.
+
+    ``curves``: columns label, threshold, road, lane, route (the mean over seeds, ``thresholds.curve_means``);
+    ``selected``: label -> road, lane, route thresholds (``thresholds.selected_thresholds``; NaN: none marked).
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8), sharey=True, layout="constrained")
+    labels = [m for m in MODEL_ORDER if m in set(curves["label"])] + sorted(set(curves["label"]) - set(MODEL_ORDER))
+    for ax, (heading, key) in zip(axes, IOU_COLUMNS.items()):
+        for label in labels:
+            sub = curves[curves["label"] == label].sort_values("threshold")
+            x, y = sub["threshold"].to_numpy(float), sub[key].to_numpy(float)
+            ax.plot(x, y, "-", color=model_color(label), lw=1.8, label=label)
+            t = selected.at[label, key] if label in selected.index and key in selected.columns else np.nan
+            if np.isfinite(t) and len(x):
+                ax.plot([t], [np.interp(t, x, y)], "D", color=model_color(label), ms=8, mec="black", zorder=4)
+        ax.axvline(fixed, color="0.3", ls="--", lw=1.2)
+        ax.set_title(f"{heading} IoU")
+        ax.set_xlabel("threshold on the sigmoid probability")
+        ax.set_xlim(0, 1)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("dataset-level IoU")
+    axes[0].set_ylim(bottom=0)
+    handles, names = axes[0].get_legend_handles_labels()
+    handles += [plt.Line2D([], [], color="0.3", ls="--", label=f"fixed threshold {fixed:g}"),
+                plt.Line2D([], [], ls="", marker="D", color="0.6", mec="black", ms=8, label="validation-selected threshold")]
+    fig.legend(handles=handles, loc="outside right center")
+    fig.suptitle(title or "IoU against the threshold")
     return fig
