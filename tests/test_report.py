@@ -13,6 +13,7 @@ from torch import nn
 
 from bevbench.config import resolve
 from bevbench.errors import BevbenchError
+from bevbench.report import reference as REF
 from bevbench.report import tables as T
 from bevbench.report.figures import png_is_nonblank
 
@@ -197,17 +198,26 @@ def test_build_report_on_fake_sweep(fake, tiny_models, tmp_path):
         assert (out / f).stat().st_size > 0
     for png in sorted(out.glob("*.png")):
         assert png_is_nonblank(png), png
-    # Table 2/3 numbers: mean of the two seeds, with a t CI of the 2 values
-    iou = pd.read_csv(out / "iou.csv").set_index("model")
-    assert list(iou.index) == list(T.MODEL_ORDER)
+    # Table 2/3 numbers: mean of the two seeds, with a t CI of the 2 values; each followed by the study's row
+    csv = pd.read_csv(out / "iou.csv")
+    assert list(csv["source"]) == ["ours", "study"] * 6
+    assert list(csv["model"]) == [m for label in T.MODEL_ORDER for m in (label, f"{label} (study)")]
+    iou = csv.set_index("model")
     t = fake["truth"]
     for label in T.MODEL_ORDER:
         vals = [t[(label, s, "Town02", "road")] for s in (0, 1)]
         assert iou.at[label, "Road"] == pytest.approx(np.mean(vals))
         assert iou.at[label, "Road ci"] == pytest.approx(T.mean_ci(vals)[1])
         assert iou.at[label, "Road n"] == 2
+        assert iou.at[label, "Road Δ"] == pytest.approx(np.mean(vals) - REF.IOU["Town02"][label]["road"])
+        assert iou.at[f"{label} (study)", "Trajectory"] == REF.IOU["Town02"][label]["route"]
     md = (out / "iou.md").read_text().splitlines()
-    assert len(md) == 8 and "**" in md[-1] and "±" in md[2]  # unet-l1-4cam best; CIs shown
+    assert md[0] == "| Model | Road | Trajectory | Lane | Road Δ | Trajectory Δ | Lane Δ |"
+    assert len(md) == 2 + 12 and "±" in md[2] and md[3].startswith("| *cvt-focal-3cam (study)* | 0.898 | 0.779 | 0.297 |")
+    assert "**" in md[-2] and "**" not in md[-1]  # unet-l1-4cam best of ours; the study's rows never bold
+    assert md[2].endswith("| -0.393 | -0.374 | +0.108 |")  # 0.505 - 0.8981, 0.405 - 0.7787, 0.405 - 0.2970
+    tex = (out / "iou.tex").read_text()
+    assert r"\textit{cvt-l1-4cam (study)} & 0.914 & 0.781 & 0.316 &  &  &  \\" in tex and r"Road $\Delta$" in tex and "Table 3" in tex
     # Table 1 for route 1 frame 3: route IoU from the per-frame parquet (0.2 + 0.1 i)
     frame = pd.read_csv(out / "frame.csv").set_index("model")
     assert frame.at["cvt-l1-3cam", "Trajectory"] == pytest.approx(0.3)
@@ -220,6 +230,18 @@ def test_build_report_on_fake_sweep(fake, tiny_models, tmp_path):
     assert "unet-l1-4cam" in res.summary and "best unet-l1-4cam" in res.summary
     js = json.loads((out / "report.json").read_text())
     assert js["sweep"] == fake["parent"] and len(js["iou"]) == 6
+    assert js["reference"]["table"] == "Table 3" and js["reference"]["delta"]["cvt-l1-4cam"]["Lane"] == pytest.approx(iou.at["cvt-l1-4cam", "Lane Δ"])
+    # the findings: two seeds 0.01 apart, models 0.05 apart: CIs overlap between neighbours
+    verdicts = {f["id"]: f["fixed"]["verdict"] for f in js["findings"]}
+    assert list(verdicts) == [f"F{i}" for i in range(1, 8)]
+    assert verdicts["F1"] == "not reproduced"  # unet-l1-4cam is best everywhere, several CVTs clearly below
+    assert verdicts["F2"] == "inconclusive"  # best UNet 0.655 vs best CVT 0.555, intervals ± 0.064
+    assert verdicts["F4"] == "not reproduced"  # UNet's val loss is lower than CVT's here
+    assert all(f["valthr"] is None for f in js["findings"])
+    # runs evaluated before threshold selection: no val-selected table or curves, and the scorecard says so
+    assert "iou_valthr.md" not in names and "iou_threshold.png" not in names
+    assert "## Findings" in report and report.count("thresholds absent") == 8
+    assert any("_valthr" in n for n in res.notes) and any("iou_vs_threshold.csv" in n for n in res.notes)
     # logged onto the parent run
     arts = {a.path for a in fake["client"].list_artifacts(fake["parent"], "report/Town02")}
     assert "report/Town02/report.md" in arts and "report/Town02/iou.tex" in arts

@@ -9,7 +9,9 @@ renderers (:mod:`~bevbench.report.tables`), figures, the route map (:mod:`~bevbe
 
 Outputs (file names are stable; tests and docs rely on them)::
 
-    iou.md | iou.tex | iou.csv            per-channel IoU per model (paper Tables 2/3), mean ± 95% CI with seeds
+    iou.md | iou.tex | iou.csv            per-channel IoU per model (paper Tables 2/3), mean ± 95% CI with seeds,
+                                          the study's rows and ours minus the study's (Δ)
+    iou_valthr.md | .tex | .csv           the same at the validation-selected thresholds (runs that carry them)
     frame.md | frame.tex | frame.csv      IoU of each model on the chosen frame (paper Table 1)
     segments.md | segments.csv            IoU per segment type (straight / turn / junction) per model
     efficiency.md | efficiency.csv        parameters, measured frames/s at batch 1, mean IoU
@@ -17,7 +19,9 @@ Outputs (file names are stable; tests and docs rely on them)::
     loss_curves.png                       train / val loss per epoch (training-section figure)
     route_iou.png                         IoU along the route, CVT vs UNet, with the town map (Figures 2b/7)
     segment_iou.png | speed_accuracy.png  beyond the paper
+    iou_threshold.png                     IoU against the threshold per channel, fixed and selected ones marked
     summary.md                            which model wins where, generated from the numbers
+    (report.md "Findings")                the study's claims F1-F7 checked on the sweep (bevbench.report.findings)
     report.json                           the key numbers (machine-readable)
     report.md                             everything above tied together, figures inline
 """
@@ -37,11 +41,14 @@ import pandas as pd  # noqa: E402
 from bevbench.data import format as fmt  # noqa: E402
 from bevbench.errors import BevbenchError  # noqa: E402
 from bevbench.report import figures as F  # noqa: E402
+from bevbench.report import reference  # noqa: E402
 from bevbench.report import tables as T  # noqa: E402
-from bevbench.report.data import Sweep, load_sweep, metric_history, per_frame  # noqa: E402
+from bevbench.report import thresholds as TH  # noqa: E402
+from bevbench.report.data import Sweep, load_sweep, metric_history, per_frame, threshold_curves  # noqa: E402
 from bevbench.report.document import json_default, report_json, report_md  # noqa: E402
 from bevbench.report.inference import load_models, measure_speed, run_inference  # noqa: E402
 from bevbench.report.maps import route_path, town_map  # noqa: E402
+from bevbench.report.findings import Finding, scorecard  # noqa: E402
 from bevbench.report.summary import default_route_models, summary_text  # noqa: E402
 
 #: Keys of a sweep parent run (params or tags) that may name its dataset folder.
@@ -61,6 +68,8 @@ class ReportResult:
     notes: list[str] = field(default_factory=list)
     route: int | None = None
     frame: int | None = None
+    findings: list[Finding] = field(default_factory=list)
+    fixed_threshold: float = 0.5
 
 
 # ----------------------------------------------------------------------------------------------- helpers
@@ -158,7 +167,7 @@ def build_report(
     out_dir.mkdir(parents=True, exist_ok=True)
     result = ReportResult(out_dir=out_dir, sweep=sweep, town=town)
     cache = Path(tempfile.mkdtemp(prefix="bevbench-report-"))
-    steps = ["tables", "loss curves", "per-frame", "models", "figures", "report"]
+    steps = ["tables", "loss curves", "per-frame", "thresholds", "models", "figures", "report"]
 
     from rich.progress import Progress
 
@@ -172,7 +181,15 @@ def build_report(
         iou = T.iou_table(runs, town)
         seeds = int(runs.groupby("label")["seed"].nunique().max())
         ci_note = f"mean ± 95% CI (t-distribution) over {seeds} seeds" if seeds > 1 else "one seed per model"
-        _write_table(result, "iou", iou, f"IoU per channel on {town} ({ci_note})")
+        ref = f"; rows (study): the study's {reference.TABLES[town]}, Δ = ours minus the study's" if town in reference.TABLES else ""
+        result.fixed_threshold = TH.fixed_threshold(runs)
+        _write_table(result, "iou", reference.with_reference(iou, town), f"IoU per channel on {town} at threshold {result.fixed_threshold:g} ({ci_note}){ref}")
+        valthr = TH.valthr_table(runs, town)
+        if valthr is not None:
+            _write_table(result, "iou_valthr", valthr, f"IoU per channel on {town} at the thresholds selected on the validation route ({ci_note}); "
+                         f"thr: the selected threshold, Δ: gain over {result.fixed_threshold:g}")
+        else:
+            result.notes.append(f"no {town}/iou_*_valthr metrics (runs evaluated before threshold selection): no val-selected IoU table")
         step("tables")
 
         # --- loss curves
@@ -204,7 +221,17 @@ def build_report(
             _write_table(result, "frame", T.frame_table(pf, result.route, result.frame), f"IoU per channel on {town} route {result.route:02d}, frame {result.frame}")
             seg = T.segment_table(pf)
             _write_table(result, "segments", seg, f"IoU per segment type on {town}", tex=False)
+        result.findings = scorecard(runs, pf if len(pf) else None, town)
         step("per-frame")
+
+        # --- IoU against the threshold
+        curves = threshold_curves(sweep, town, cache / "thresholds")
+        if len(curves):
+            title = f"{town}: dataset-level IoU against the threshold (mean over seeds)"
+            _save_fig(result, "iou_threshold.png", F.iou_threshold(TH.curve_means(curves), TH.selected_thresholds(runs), result.fixed_threshold, title))
+        else:
+            result.notes.append(f"no eval/{town}/iou_vs_threshold.csv artifact on any run: IoU-against-threshold figure skipped")
+        step("thresholds")
 
         # --- checkpoints: inference grid and speed
         loaded = {}

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from bevbench.report import findings as FD
+from bevbench.report import reference
 from bevbench.report import tables as T
 
 if TYPE_CHECKING:
@@ -37,9 +39,29 @@ def report_json(result: ReportResult, iou: pd.DataFrame, eff: pd.DataFrame | Non
         "ci": ci_note,
         "iou": {m: {k: nan_to_none(float(v)) for k, v in row.items()} for m, row in iou.iterrows()},
         "efficiency": None if eff is None else {m: {k: nan_to_none(float(v)) for k, v in row.items()} for m, row in eff.iterrows()},
+        "fixed_threshold": result.fixed_threshold,
+        "iou_valthr": _numbers(result.tables.get("iou_valthr")),
+        "reference": _reference_json(result.town, iou),
+        "findings": FD.to_json(result.findings),
         "files": sorted(p.name for p in result.files),
         "notes": result.notes,
     }
+
+
+def _numbers(table: pd.DataFrame | None) -> dict[str, dict[str, float | None]] | None:
+    if table is None:
+        return None
+    cols = [c for c in table.columns if c != reference.SOURCE_COLUMN]
+    return {m: {k: nan_to_none(float(row[k])) for k in cols} for m, row in table.iterrows()}
+
+
+def _reference_json(town: str, iou: pd.DataFrame) -> dict[str, Any] | None:
+    """The study's values of ``town`` (by heading) and our deltas per model, or None when it has no table."""
+    if town not in reference.TABLES:
+        return None
+    study = {m: {h: reference.study_value(town, m, k) for h, k in T.IOU_COLUMNS.items()} for m in reference.IOU[town]}
+    delta = {m: {h: nan_to_none(float(iou.at[m, h] - study[m][h])) for h in T.IOU_COLUMNS} for m in iou.index if m in study}
+    return {"source": reference.SOURCE, "table": reference.TABLES[town], "iou": study, "delta": delta}
 
 
 def report_md(result: ReportResult, ci_note: str) -> str:
@@ -56,11 +78,36 @@ def report_md(result: ReportResult, ci_note: str) -> str:
         result.summary,
         f"## IoU per channel ({ci_note})",
         "",
-        "Dataset-level IoU (intersections and unions summed over every frame), like the paper's Tables 2 and 3. "
-        "Also as [LaTeX](iou.tex) and [CSV](iou.csv).",
+        f"Dataset-level IoU (intersections and unions summed over every frame) at the fixed threshold {result.fixed_threshold:g}, "
+        "like the paper's Tables 2 and 3. "
+        + (f"Rows in italics marked (study) are the study's own {reference.TABLES[t]}; `<channel> Δ` is our value minus "
+           "the study's for the same model (blank where the study has no such model). " if t in reference.TABLES else
+           f"The study reports no values for {t}. ")
+        + "Also as [LaTeX](iou.tex) and [CSV](iou.csv).",
         "",
         T.to_markdown(result.tables["iou"]),
     ]
+    if "iou_valthr" in result.tables:
+        parts += [
+            "### IoU at the validation-selected thresholds",
+            "",
+            "The same IoU with one threshold per channel and model, selected on the validation route (Town01 route 00) "
+            f"by the evaluation; `thr` is the selected threshold (mean over seeds), `Δ` the gain over {result.fixed_threshold:g}. "
+            + ("On Town01 the thresholds were selected on these same frames, so this is an optimistic figure. " if t == "Town01" else "")
+            + f"The headline stays the fixed {result.fixed_threshold:g}. [LaTeX](iou_valthr.tex), [CSV](iou_valthr.csv).",
+            "",
+            T.to_markdown(result.tables["iou_valthr"]),
+        ]
+    if "iou_threshold.png" in names:
+        parts += [
+            "![IoU against the threshold](iou_threshold.png)",
+            "",
+            f"Dataset-level IoU on {t} at every threshold of the evaluation's grid; dashed: the fixed {result.fixed_threshold:g}, "
+            "diamonds: each model's validation-selected threshold.",
+            "",
+        ]
+    if result.findings:
+        parts.append(FD.to_markdown(result.findings, result.fixed_threshold))
     if "frame" in result.tables:
         parts += [
             f"## One frame: route {result.route:02d}, frame {result.frame}",
