@@ -1,8 +1,8 @@
 """Layering: lower layers never import higher ones (read from the source's AST, so lazy imports count too).
 
-geometry / io / calibration / errors / config -> towns -> render -> data (and record, robustness) -> models / training
--> sweep / report -> commands / cli. In particular nothing under ``bevbench/render`` or ``bevbench/towns``
-imports ``bevbench.data``.
+geometry / io / calibration / errors / config -> towns -> render -> data, record -> models, training
+-> sweep, report, robustness -> commands, cli; a top-level ``<layer>_<part>.py`` belongs to ``<layer>``.
+In particular nothing under ``bevbench/render`` or ``bevbench/towns`` imports ``bevbench.data``.
 """
 import ast
 from pathlib import Path
@@ -16,11 +16,17 @@ LAYERS = {
     "errors": 0, "io": 0, "calibration": 0, "geometry": 0, "config": 0,
     "towns": 1,
     "render": 2,
-    "data": 3, "record": 3, "robustness": 3,
+    "data": 3, "record": 3,
     "models": 4, "training": 4,
-    "sweep": 5, "report": 5,
+    "sweep": 5, "report": 5, "robustness": 5,
     "commands": 6, "cli": 6,
 }
+
+
+def layer_of(name: str) -> int | None:
+    """Rank of the top-level bevbench module or package ``name``; ``<layer>_<part>`` modules (``sweep_plan``)
+    are part of ``<layer>``. None when unplaced."""
+    return LAYERS.get(name, LAYERS.get(name.split("_")[0]))
 
 
 def imported_modules(source: str, module: str) -> list[str]:
@@ -41,11 +47,11 @@ def imported_modules(source: str, module: str) -> list[str]:
 
 def layer_violations(source: str, module: str) -> list[str]:
     """The imports of ``module`` that reach a higher layer than its own."""
-    own = LAYERS[module.split(".")[1]]
+    own = layer_of(module.split(".")[1])
     bad = []
     for name in imported_modules(source, module):
         parts = name.split(".")
-        if parts[0] == "bevbench" and len(parts) > 1 and parts[1] in LAYERS and LAYERS[parts[1]] > own:
+        if parts[0] == "bevbench" and len(parts) > 1 and (layer_of(parts[1]) or 0) > own:
             bad.append(name)
     return bad
 
@@ -61,7 +67,7 @@ def _modules():
 
 
 def test_every_package_module_has_a_layer():
-    unplaced = {m.split(".")[1] for _, m in _modules()} - set(LAYERS)
+    unplaced = {m.split(".")[1] for _, m in _modules() if layer_of(m.split(".")[1]) is None}
     assert not unplaced, f"add {sorted(unplaced)} to LAYERS in tests/test_layering.py (and to DESIGN.md's layering)"
 
 
@@ -76,6 +82,11 @@ def test_render_and_towns_never_import_data():
 def test_no_module_imports_a_higher_layer():
     bad = {m: layer_violations(f.read_text(), m) for f, m in _modules()}
     assert not {m: b for m, b in bad.items() if b}
+
+
+def test_parts_of_a_layer_share_its_rank():
+    assert layer_of("sweep_plan") == LAYERS["sweep"] and layer_of("render") == LAYERS["render"] and layer_of("zzz") is None
+    assert layer_violations("from bevbench.sweep_plan import x", "bevbench.training.run")
 
 
 @pytest.mark.parametrize("source", [

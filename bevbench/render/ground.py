@@ -30,7 +30,7 @@ ROW = 1024  # remap maps are laid out in rows of this many points (cv2.remap wan
 def _u8x4(w: np.ndarray) -> np.ndarray:
     """Weights in [0, 1] float [...] -> uint8 [..., 4] (x 255, rounded), the same in every channel."""
     u = np.clip(np.round(np.asarray(w, np.float64) * 255.0), 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(np.repeat(u[..., None], 4, axis=-1))
+    return cv2.merge([u, u, u, u]) if u.ndim == 2 and u.size else np.ascontiguousarray(np.repeat(u[..., None], 4, axis=-1))
 
 
 class CameraLUT:
@@ -108,6 +108,8 @@ class CameraLUT:
         self.gather = inv.astype(np.intp)
         self.sky_mask = (~ground).astype(np.uint8)  # [H,W] 1 where the sky (or ground beyond max_distance) shows
         self.far_ramp = np.clip((self.range_m - 0.55 * max_distance) / (0.45 * max_distance), 0.0, 1.0).astype(np.float32)  # [H,W]
+        self.range_pts = self.range_m.reshape(-1)[self.point_pixel]  # [P] metres, in point order
+        self.far_pts = self.far_ramp.reshape(-1)[self.point_pixel]  # [P]
         self.ego_to_cv = cam.ego_to_cv()  # [3,4]
         cosv = np.abs(dz).astype(np.float32)
         fresnel = (0.04 + 0.96 * (1.0 - cosv) ** 5).astype(np.float32)  # [H,W] Schlick, for wet reflections
@@ -121,20 +123,21 @@ class CameraLUT:
         self.sky_map = cv2.convertMaps(sky_map, None, cv2.CV_16SC2) if n_pts else (None, None)  # fixed-point remap maps
 
     def haze_weights(self, fog: float, haze_rgb: np.ndarray) -> dict[str, np.ndarray]:
-        """Everything fixed per camera and (fog, haze colour), i.e. per route, for the ground in point order:
+        """Everything fixed per camera and (fog, haze colour) -- per route, or per run of frames when the weather
+        drifts (fog and cloudiness move in quantised steps) -- for the ground in point order:
         ``keep`` = 1 - haze float32 [P/ROW, ROW] (haze = max(1 - exp(-fog * range), far ramp)), the mip
         weights with ``keep`` folded in as uint8 [P/ROW, ROW, 4] (``w_lo``, ``w_hi``) and the added haze
         colour ``haze * haze_rgb`` as uint8 ``haze_rgba`` [P/ROW, ROW, 4] and float32 ``haze_planes`` 3 x
         [P/ROW, ROW] (``haze_rgb`` [3] float RGB)."""
-        rng = self.range_m.reshape(-1)[self.point_pixel]
-        hz = np.maximum(1.0 - np.exp(-float(fog) * rng), self.far_ramp.reshape(-1)[self.point_pixel]).astype(np.float32)  # [P]
-        keep = (1.0 - hz).astype(np.float32)
-        k2 = keep.reshape(-1, ROW)
-        term = np.zeros((self.n_pts, 4), np.float32)
-        term[:, :3] = hz[:, None] * np.asarray(haze_rgb, np.float32)[None, :]
+        # about 0.1 ms per camera (planar, no [P,3] broadcasts), so a cache miss per frame is affordable
+        hz = np.maximum(1.0 - np.exp(-float(fog) * self.range_pts), self.far_pts).astype(np.float32).reshape(-1, ROW)
+        k2 = (1.0 - hz).astype(np.float32)  # keep
+        rgb = np.asarray(haze_rgb, np.float32)
+        planes = [hz * rgb[c] for c in range(3)]  # 3 x [P/ROW, ROW] float32 added haze colour
+        u8 = [np.clip(np.round(p), 0, 255).astype(np.uint8) for p in planes]
         return {"keep": k2, "w_lo": _u8x4(self.w_lo * k2), "w_hi": _u8x4(self.w_hi * k2),
-                "haze_rgba": np.clip(np.round(term), 0, 255).astype(np.uint8).reshape(-1, ROW, 4),
-                "haze_planes": [np.ascontiguousarray(term[:, c].reshape(-1, ROW)) for c in range(3)]}
+                "haze_rgba": cv2.merge(u8 + [np.zeros_like(u8[0])]) if self.n_pts else np.zeros((0, ROW, 4), np.uint8),
+                "haze_planes": planes}
 
     def ground_samples(self, pyramid: list[np.ndarray], affine: np.ndarray, border: tuple) -> tuple[np.ndarray, np.ndarray]:
         """The ground texture RGBA uint8 at every ground point at its two mip levels: (lo, hi), each
