@@ -3,17 +3,16 @@
 Needs only ``Town.raster``, ``Town.scene``, ``Town.style`` and ``Town.name``, so it renders procedural towns and
 real CARLA maps alike. :class:`Renderer` composes the stages, one file each:
 
-=============================  =================================================================================
-:mod:`~bevbench.render.materials`   town styles and the world-frame ground texture with its mip pyramid (built once)
-:mod:`~bevbench.render.conditions`  lighting and weather of a frame (:class:`Conditions`, :func:`conditions_for`,
-                                    drifting along a route with ``t_s``) and the :class:`~.conditions.Light`
-:mod:`~bevbench.render.parking`     parked vehicles moved to the curb, and the ones that would block a route
-:mod:`~bevbench.render.prisms`      scene objects prepared as prisms with facade detail, in flat tables
-:mod:`~bevbench.render.ground`      per-camera ground LUT; the ground sampled, lit and hazed
-:mod:`~bevbench.render.sky`         the sky of all cameras, and the haze colour
-:mod:`~bevbench.render.objects`     culling, near clipping, lighting and drawing of the prisms
-:mod:`~bevbench.render.post`        exposure and lens vignette
-=============================  =================================================================================
+* :mod:`~bevbench.render.materials` -- town styles and the world-frame ground texture with its mip pyramid
+  (built once per town);
+* :mod:`~bevbench.render.conditions` -- lighting and weather of a frame (:class:`Conditions`,
+  :func:`conditions_for`, drifting along a route with ``t_s``) and the :class:`~bevbench.render.conditions.Light`;
+* :mod:`~bevbench.render.parking` -- parked vehicles moved to the curb, and the ones that would block a route;
+* :mod:`~bevbench.render.prisms` -- scene objects prepared as prisms with facade detail, in flat tables;
+* :mod:`~bevbench.render.ground` -- the per-camera ground LUT; the ground sampled, lit and hazed;
+* :mod:`~bevbench.render.sky` -- the sky of all cameras, and the haze colour;
+* :mod:`~bevbench.render.objects` -- culling, near clipping, lighting and drawing of the prisms;
+* :mod:`~bevbench.render.post` -- exposure and lens vignette.
 
 How a frame is drawn (per camera)
 ---------------------------------
