@@ -78,9 +78,9 @@ def test_generated_dataset_layout_and_counts(reference):
     bev = fmt.read_bev(fmt.bev_path(rdir, 0))
     assert bev.shape == (3, 48, 48) and bev[0].any()  # smoke BEV grid, road visible
     assert fmt.read_trajectory(fmt.trajectory_path(rdir, 0)).any()
-    # the frames are spaced evenly along the route
-    s = index["s_m"].to_numpy()
-    assert abs((s[1] - s[0]) - (s[-1] - s[-2])) < 1e-3
+    # the frames are spaced evenly in driving time (the driven ego), so their progress grows
+    t, s = index["t_s"].to_numpy(), index["s_m"].to_numpy()
+    assert abs((t[1] - t[0]) - (t[-1] - t[-2])) < 1e-3 and s[-1] > s[0]
 
 
 def test_two_workers_give_byte_identical_dataset(reference, tmp_path, cache_dir):
@@ -189,3 +189,60 @@ def test_show_sample_figure(reference, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(BevbenchError, match="--frame"):
         show_sample(out, 999, tmp_path / "bad.png")
+
+
+def test_driven_frames_in_the_index_and_manifest(reference):
+    """The default driver is the study's: off-centre poses in index.csv, per-split statistics in dataset.json."""
+    import numpy as np
+
+    out, _ = reference
+    meta = fmt.read_manifest(out)
+    assert meta["driver"]["name"] == "study" and meta["bev"]["labels"] == "study"
+    st = meta["driver"]["stats"]["train"]
+    assert st["frames"] == 10 and 0 < st["offset_max_m"] <= 1.2 and st["heading_err_p95_deg"] <= 15.0
+    idx = fmt.read_index(fmt.route_dir(out, "Town02", 0))
+    assert {"t_s", "offset_m", "heading_err_deg", "speed_mps"} <= set(idx.columns)
+    assert np.all(np.diff(idx["t_s"]) > 0) and np.all(np.diff(idx["s_m"]) > 0)
+    assert np.abs(idx["offset_m"]).max() > 0.0
+
+
+def test_repeated_routes_files_and_town_all(carla_data, tmp_path, cache_dir):
+    """CARLA's own Town01 + routes_training.xml beside a second town from another routes file (the leaderboard
+    keeps Town02 in routes_testing.xml): --routes twice, test split Town02:all, --xodr-dir with both maps."""
+    import shutil
+
+    from bevbench.towns import embedded_xodr, load_routes, load_town, write_routes_xml
+
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    shutil.copy(carla_data / "Town01.xodr", maps / "Town01.xodr")
+    (maps / "Town02.xodr").write_text(embedded_xodr("Town02"))
+    town02 = load_town("Town02", xodr=maps / "Town02.xodr")
+    testing = tmp_path / "routes_testing.xml"
+    write_routes_xml(load_routes(town02, None, [3, 5]), testing)
+    out = tmp_path / "ds"
+    args = ["--set", "generate.train=Town01:01", "--set", "generate.val=Town01:00", "--set", "generate.test=Town02:all",
+            "--set", "generate.frames_train=2", "--set", "generate.frames_val=1", "--set", "generate.frames_test=2"]
+    env = dict(os.environ, BEVBENCH_CACHE=str(cache_dir.parent / "cli-cache"), PYTHONPATH=str(REPO))
+    r = subprocess.run([sys.executable, "-m", "bevbench.cli", "generate", "--preset", "smoke", "--out", str(out), "--quiet",
+                        "--xodr-dir", str(maps), "--routes", str(carla_data / "routes_training.xml"), "--routes", str(testing), *args],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-800:]
+    meta = fmt.read_manifest(out)
+    assert [x["route"] for x in meta["splits"]["test"]["routes"]] == [3, 5]
+    assert meta["towns_source"] == "opendrive-files" and "routes_testing.xml" in meta["routes_source"]
+    assert (fmt.route_dir(out, "Town01", 1) / fmt.INDEX).is_file() and (fmt.route_dir(out, "Town02", 5) / fmt.INDEX).is_file()
+    # the same town and route id in two files is a one-line error naming the file
+    r = subprocess.run([sys.executable, "-m", "bevbench.cli", "generate", "--preset", "smoke", "--out", str(tmp_path / "dup"), "--quiet",
+                        "--xodr-dir", str(maps), "--routes", str(testing), "--routes", str(testing), *args],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "routes_testing.xml" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_route_list_all_needs_known_routes():
+    from bevbench.config import parse_route_list, route_list_towns
+
+    assert parse_route_list("Town02:all", {"Town02": [4, 1]}) == [("Town02", 1), ("Town02", 4)]
+    assert route_list_towns("Town01:01-02,Town02:all") == {"Town01": [1, 2], "Town02": None}
+    with pytest.raises(BevbenchError, match="all"):
+        parse_route_list("Town02:all")

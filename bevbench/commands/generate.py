@@ -16,7 +16,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=None, help="generate.seed (lighting/weather variation)")
     p.add_argument("--workers", type=int, default=None, help="worker processes (generate.workers); output is the same for any value")
     p.add_argument("--xodr-dir", default=None, help="folder of <Town>.xodr files (real maps) instead of the procedural towns")
-    p.add_argument("--routes", default=None, help="leaderboard route XML for the towns (default: the towns' embedded routes)")
+    p.add_argument("--routes", action="append", default=None, metavar="XML",
+                   help="leaderboard route XML for the towns (default: the towns' embedded routes); repeat for several "
+                   "files, e.g. routes_training.xml (Town01) and routes_testing.xml (Town02)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key, e.g. generate.frames_train=100")
     p.add_argument("--no-texture-cache", action="store_true", help="do not cache ground textures in $BEVBENCH_CACHE (~/.cache/bevbench)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

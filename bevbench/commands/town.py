@@ -31,6 +31,15 @@ def register(subparsers) -> None:
     s.add_argument("--out", required=True, help="output PNG")
     s.set_defaults(func=_show)
 
+    lb = sub.add_parser("labels", help="draw one frame's BEV targets under the study and painted label conventions")
+    lb.add_argument("--town", required=True, help="town name (Town01/Town02 procedural unless --xodr)")
+    lb.add_argument("--xodr", default=None, help="OpenDRIVE file (default: the embedded procedural town)")
+    lb.add_argument("--routes", default=None, help="route XML (default: the town's embedded routes)")
+    lb.add_argument("--route", type=int, default=0, help="route id (default 0)")
+    lb.add_argument("--s", type=float, default=None, help="metres along the route (default: the first turn)")
+    lb.add_argument("--out", required=True, help="output PNG")
+    lb.set_defaults(func=_labels)
+
 
 def _export(args: argparse.Namespace) -> int:
     from bevbench.data.format import atomic_write_text
@@ -86,5 +95,22 @@ def _show(args: argparse.Namespace) -> int:
     town = load_town(args.town, xodr=args.xodr)
     routes = load_routes(town, args.routes)
     plot_town(town, routes, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _labels(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from bevbench.towns import load_routes, load_town
+    from bevbench.towns.plot import plot_label_conventions
+
+    town = load_town(args.town, xodr=args.xodr)
+    route = load_routes(town, args.routes, [args.route])[0]
+    s = args.s
+    if s is None:  # a little before the first turn, so the picture shows a bend
+        turns = np.flatnonzero(route.segment == "turn")
+        s = float(max(0.0, route.s[turns[0]] - 12.0)) if len(turns) else route.length_m / 2
+    plot_label_conventions(town, route, float(s), args.out)
     print(f"wrote {args.out}")
     return 0

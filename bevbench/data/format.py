@@ -40,6 +40,9 @@ SEGMENTS = ("straight", "turn", "junction")
 #: Per-frame columns of index.csv: frame number, ego pose in the world (CARLA: metres, degrees), distance along
 #: the route (metres), segment label (SEGMENTS).
 INDEX_COLUMNS = ("frame", "x", "y", "z", "pitch", "yaw", "roll", "s_m", "segment")
+#: Optional per-frame columns, written when present (datasets of the driven ego): seconds since the route start,
+#: signed lateral offset from the route's lane centre (m, right +), heading error against the route (deg), speed.
+DRIVE_COLUMNS = ("t_s", "offset_m", "heading_err_deg", "speed_mps")
 
 cv2.setNumThreads(1)
 
@@ -203,7 +206,8 @@ def write_index(rdir: str | Path, index: pd.DataFrame) -> None:
     missing = [c for c in INDEX_COLUMNS if c not in index.columns]
     if missing:
         raise ValueError(f"index lacks columns {missing}")
-    atomic_write_text(Path(rdir) / INDEX, index.loc[:, list(INDEX_COLUMNS)].to_csv(index=False, float_format="%.6f"))
+    cols = list(INDEX_COLUMNS) + [c for c in DRIVE_COLUMNS if c in index.columns]
+    atomic_write_text(Path(rdir) / INDEX, index.loc[:, cols].to_csv(index=False, float_format="%.6f"))
 
 
 def read_index(rdir: str | Path) -> pd.DataFrame:

@@ -2,12 +2,16 @@
 
 * **Plan** — each split (``generate.train`` / ``val`` / ``test``: ``Town:ids`` lists) gets ``generate.frames_*``
   frames, spread over its routes in proportion to route length (largest remainder, so the split total is
-  exact; ``max_frames_per_route`` caps a route). Route ``r`` with ``n`` frames samples the ego at
-  ``s_k = (k + 0.5) * L / n`` metres (k = 0..n-1): the frame spacing per route is ``L / n``. The paper
-  preset gives exactly 19,287 / 2,000 / 25,376 frames.
-* **Determinism** — a frame depends only on (seed, town, route, frame): its pose, its lighting
-  (:func:`bevbench.render.renderer.conditions_for`) and the deterministic encoders. ``--workers`` only changes
-  who renders it, so the output is byte-identical for the same seed whatever the worker count.
+  exact; ``max_frames_per_route`` caps a route). Where each frame is follows ``generate.driver``
+  (:mod:`bevbench.data.frames`): ``study`` drives the route once with the study's noisy agent and spreads its
+  ``n`` frames uniformly in driving time; ``rails`` puts the ego on the lane centre at
+  ``s_k = (k + 0.5) * L / n`` metres. The paper preset gives exactly 19,287 / 2,000 / 25,376 frames.
+  A split spec may name every route of a town (``Town02:all``); ``--routes`` may be given several times (the
+  leaderboard keeps Town01 in ``routes_training.xml`` and Town02 in ``routes_testing.xml``).
+* **Determinism** — a frame depends only on (seed, town, route, frame): its driven pose, its lighting and
+  weather drifting along the route (:func:`bevbench.render.renderer.conditions_for` at the frame's driving
+  time) and the deterministic encoders. ``--workers`` only changes who renders it, so the output is
+  byte-identical for the same seed whatever the worker count.
 * **Atomic and resumable** — every file is written by temp file + rename; ``calibration.json`` first,
   ``index.csv`` last (its presence marks the route complete). A rerun skips complete routes and complete
   frames, deletes stray temp files of a killed run and renders the rest, so the result equals an
@@ -25,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from bevbench.config import Config, parse_route_list
+from bevbench.config import Config, parse_route_list, route_list_towns
+from bevbench.data.frames import drive_for, frame_positions, frame_states, index_frame, split_drive_stats
 from bevbench.errors import BevbenchError
 
 SPLITS = ("train", "val", "test")
@@ -56,11 +61,6 @@ def allocate_frames(lengths: list[float], total: int, cap: int = 0) -> list[int]
     return counts
 
 
-def frame_positions(length_m: float, n: int) -> np.ndarray:
-    """Distances along a route (metres) of its ``n`` frames: ``(k + 0.5) * length / n``, [n]."""
-    return (np.arange(n, dtype=np.float64) + 0.5) * (float(length_m) / max(n, 1))
-
-
 @dataclass
 class RoutePlan:
     """One route of the dataset: its split, how many frames, at which spacing (metres)."""
@@ -80,13 +80,14 @@ class RoutePlan:
                 "spacing_m": round(self.spacing_m, 4)}
 
 
-def split_routes(cfg: Config) -> dict[str, list[tuple[str, int]]]:
-    """``{split: [(town, route id), ...]}`` from ``generate.train/val/test``; a route in two splits is an error."""
+def split_routes(cfg: Config, available: dict[str, list[int]] | None = None) -> dict[str, list[tuple[str, int]]]:
+    """``{split: [(town, route id), ...]}`` from ``generate.train/val/test``; a route in two splits is an error.
+    ``available`` (town -> route ids) expands ``Town:all``."""
     out: dict[str, list[tuple[str, int]]] = {}
     seen: dict[tuple[str, int], str] = {}
     for split in SPLITS:
         spec = getattr(cfg.generate, split)
-        routes = parse_route_list(spec) if spec.strip() else []
+        routes = parse_route_list(spec, available, field=f"generate.{split}") if spec.strip() else []
         for key in routes:
             if key in seen:
                 raise BevbenchError(f"{key[0]} route {key[1]:02d} is in both {seen[key]} and {split}", field=f"generate.{split}")
@@ -98,7 +99,10 @@ def split_routes(cfg: Config) -> dict[str, list[tuple[str, int]]]:
 def plan_dataset(cfg: Config, routes: dict[tuple[str, int], Any]) -> list[RoutePlan]:
     """The frame plan of every split (see module docstring). ``routes`` maps (town, id) -> Route."""
     plans: list[RoutePlan] = []
-    for split, keys in split_routes(cfg).items():
+    available: dict[str, list[int]] = {}
+    for town, rid in routes:
+        available.setdefault(town, []).append(int(rid))
+    for split, keys in split_routes(cfg, available).items():
         if not keys:
             continue
         total = int(getattr(cfg.generate, f"frames_{split}"))
@@ -120,11 +124,24 @@ class World:
     targets: dict[str, Any] = field(default_factory=dict)
     #: per (town, route): parked vehicles hidden on that route because they would block it (bool per scene object)
     hidden: dict[tuple[str, int], Any] = field(default_factory=dict)
+    #: per (town, route): the driven route (generate.driver=study; None on rails)
+    drives: dict[tuple[str, int], Any] = field(default_factory=dict)
+    #: per (town, route): the frame states of the plan (bevbench.data.frames.frame_states), set before rendering
+    states: dict[tuple[str, int], dict[str, np.ndarray]] = field(default_factory=dict)
 
 
-def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file: str | Path | None = None,
+def routes_file_list(routes_file) -> list[Path]:
+    """``--routes`` as a list of paths (None, one path, or several)."""
+    if routes_file is None:
+        return []
+    items = [routes_file] if isinstance(routes_file, (str, Path)) else list(routes_file)
+    return [Path(p) for p in items]
+
+
+def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file=None,
                 texture_cache: str | Path | None = "default", log=None) -> World:
-    """Load the towns and routes the splits name, and build a renderer and BEV targets per town."""
+    """Load the towns and routes the splits name, drive each route (``generate.driver``), and build a renderer
+    and BEV targets per town. ``routes_file``: None (embedded routes), one leaderboard XML or several."""
     from bevbench.geometry import BevGrid
     from bevbench.render.materials import default_cache_dir
     from bevbench.render.renderer import Renderer
@@ -133,18 +150,23 @@ def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file:
 
     if texture_cache == "default":
         texture_cache = default_cache_dir()
-    if routes_file is not None and not Path(routes_file).is_file():
-        raise BevbenchError("routes file not found", path=routes_file, field="--routes")
+    files = routes_file_list(routes_file)
+    for f in files:
+        if not f.is_file():
+            raise BevbenchError("routes file not found", path=f, field="--routes")
     if xodr_dir is not None and not Path(xodr_dir).is_dir():
         raise BevbenchError("not a folder", path=xodr_dir, field="--xodr-dir")
     rig = build_rig(cfg.rig, source="config rig")
     bev = cfg.bev
     grid = BevGrid(bev.height, bev.width, bev.resolution, bev.ego_offset_px)
     world = World(cfg)
-    by_town: dict[str, list[int]] = {}
-    for keys in split_routes(cfg).values():
-        for town, rid in keys:
-            by_town.setdefault(town, []).append(rid)
+    by_town: dict[str, list[int] | None] = {}  # None: every route of the town
+    for split in SPLITS:
+        for town, ids in route_list_towns(getattr(cfg.generate, split), field=f"generate.{split}").items():
+            if ids is None or by_town.get(town, []) is None:
+                by_town[town] = None
+            else:
+                by_town.setdefault(town, []).extend(ids)
     for name, ids in by_town.items():
         t0 = time.perf_counter()
         xodr = None
@@ -153,8 +175,9 @@ def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file:
             if not xodr.is_file():
                 raise BevbenchError(f"no OpenDRIVE file for town {name!r}", path=xodr, field="--xodr-dir")
         town = load_town(name, xodr=xodr, cfg=cfg.town)
-        for route in load_routes(town, routes_file, sorted(set(ids))):
+        for route in load_routes(town, files or None, None if ids is None else sorted(set(ids))):
             world.routes[(name, int(route.route_id))] = route
+            world.drives[(name, int(route.route_id))] = drive_for(cfg, route)
         town.carla_map = None  # not picklable and not needed past routing
         world.towns[name] = town
         renderer = Renderer(town, rig, parked_vehicles=cfg.generate.parked_vehicles, texture_cache=texture_cache)
@@ -165,7 +188,8 @@ def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file:
         world.targets[name] = BevTargets(town, grid, bev)
         if log:
             n_hidden = sum(int(m.sum()) for (tn, _), m in world.hidden.items() if tn == name)
-            log(f"{name}: {len(ids)} routes, {len(town.scene)} scene objects ({n_hidden} parked-vehicle placements hidden "
+            n_routes = sum(1 for tn, _ in world.routes if tn == name)
+            log(f"{name}: {n_routes} routes ({cfg.generate.driver} driver), {len(town.scene)} scene objects ({n_hidden} parked-vehicle placements hidden "
                 f"on the routes they would block), ready in {time.perf_counter() - t0:.1f} s")
     return world
 
@@ -181,17 +205,17 @@ def frame_files(rdir: Path, cameras: list[str], frame: int) -> list[Path]:
     return [fmt.image_path(rdir, c, frame) for c in cameras] + [fmt.bev_path(rdir, frame), fmt.trajectory_path(rdir, frame)]
 
 
-def render_frames(task: tuple[str, str, int, list[int], list[float]]) -> dict[str, Any]:
-    """Worker: render and write frames ``task = (out dir, town, route id, frames, s_m)``. Returns bytes,
+def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
+    """Worker: render and write frames ``task = (out dir, town, route id, frames)``. Returns bytes,
     per-stage CPU seconds (``time.process_time``, so they do not grow with other processes' load) and the
     worker's CPU seconds for the chunk."""
     from bevbench.data import format as fmt
     from bevbench.render.renderer import conditions_for
-    from bevbench.towns import frame_pose
 
     world = _WORLD
     assert world is not None, "generator world not initialised"
-    out, town, rid, frames, svals = task
+    out, town, rid, frames = task
+    st = world.states[(town, rid)]
     cfg = world.cfg
     route = world.routes[(town, rid)]
     renderer = world.renderers[town]
@@ -202,15 +226,18 @@ def render_frames(task: tuple[str, str, int, list[int], list[float]]) -> dict[st
     t = {"pose": 0.0, "bev_targets": 0.0, "encode_write": 0.0}
     nbytes = 0
     cpu0 = time.process_time()
-    for frame, s in zip(frames, svals):
+    for frame in frames:
         t0 = time.process_time()
-        pose = frame_pose(route, s)
-        cond = conditions_for(cfg.generate.seed, town, rid, frame, vary=cfg.generate.weather, route_weather=route.weather)
+        s = float(st["s_m"][frame])
+        xy_yaw = (float(st["x"][frame]), float(st["y"][frame]), float(st["yaw"][frame]))
+        pose = {"x": xy_yaw[0], "y": xy_yaw[1], "z": float(st["z"][frame]), "pitch": 0.0, "yaw": xy_yaw[2], "roll": 0.0}
+        cond = conditions_for(cfg.generate.seed, town, rid, frame, vary=cfg.generate.weather, route_weather=route.weather,
+                              t_s=float(st["t_s"][frame]), drift=cfg.generate.weather_drift)
         t1 = time.process_time()
         images = renderer.render(pose, cond, hidden=hidden)
         t2 = time.process_time()
-        bev = targets.targets(route, s)
-        traj = targets.trajectory(route, s)
+        bev = targets.targets(route, s, pose=xy_yaw)
+        traj = targets.trajectory(route, s, pose=xy_yaw)
         t3 = time.process_time()
         nbytes += fmt.write_frame(rdir, frame, images, bev, traj, jpeg_quality=cfg.generate.jpeg_quality)
         t4 = time.process_time()
@@ -220,19 +247,6 @@ def render_frames(task: tuple[str, str, int, list[int], list[float]]) -> dict[st
     for k, v in renderer.timing.items():
         t[f"render_{k}"] = v - before.get(k, 0.0)
     return {"town": town, "route": rid, "frames": len(frames), "bytes": nbytes, "seconds": t, "cpu_seconds": time.process_time() - cpu0}
-
-
-def _index_frame(route, frames: int) -> "Any":
-    import pandas as pd
-
-    from bevbench.towns import frame_pose, segment_at
-
-    rows = []
-    for k, s in enumerate(frame_positions(route.length_m, frames)):
-        p = frame_pose(route, float(s))
-        rows.append({"frame": k, "x": p["x"], "y": p["y"], "z": p["z"], "pitch": p["pitch"], "yaw": p["yaw"], "roll": p["roll"],
-                     "s_m": float(s), "segment": segment_at(route, float(s))})
-    return pd.DataFrame(rows)
 
 
 def _clean_temp(folder: Path) -> int:
@@ -245,8 +259,10 @@ def _clean_temp(folder: Path) -> int:
     return n
 
 
-def manifest_meta(cfg: Config, plans: list[RoutePlan], rig_cal: dict[str, Any], *, xodr_dir=None, routes_file=None) -> dict[str, Any]:
-    """The deterministic content of ``dataset.json`` (no timestamps, no absolute paths)."""
+def manifest_meta(cfg: Config, plans: list[RoutePlan], rig_cal: dict[str, Any], *, xodr_dir=None, routes_file=None,
+                  states: dict | None = None) -> dict[str, Any]:
+    """The deterministic content of ``dataset.json`` (no timestamps, no absolute paths). ``states`` (the frame
+    states per route) adds the driven ego's offset / heading statistics per split."""
     splits: dict[str, Any] = {}
     for p in plans:
         s = splits.setdefault(p.split, {"frames": 0, "routes": []})
@@ -255,15 +271,18 @@ def manifest_meta(cfg: Config, plans: list[RoutePlan], rig_cal: dict[str, Any], 
     return {
         "source": SOURCE,
         "towns_source": "opendrive-files" if xodr_dir else "procedural",
-        "routes_source": Path(routes_file).name if routes_file else "embedded",
+        "routes_source": ", ".join(p.name for p in routes_file_list(routes_file)) or "embedded",
         "seed": int(cfg.generate.seed),
         "cameras": list(rig_cal),
         "rig": rig_cal,
         "bev": {"height": cfg.bev.height, "width": cfg.bev.width, "resolution": cfg.bev.resolution, "ego_offset_px": cfg.bev.ego_offset_px,
-                "channels": ["road", "lane", "route"]},
+                "channels": ["road", "lane", "route"], "labels": cfg.bev.labels},
+        "driver": {"name": cfg.generate.driver, "tick_s": cfg.generate.tick_s,
+                   "stats": split_drive_stats(plans, states) if states else {}},
         "image_format": {"type": "jpeg", "quality": int(cfg.generate.jpeg_quality)},
         "splits": splits,
-        "config": {"preset": cfg.preset, "generate": cfg.to_dict()["generate"] | {"workers": None}, "bev": cfg.to_dict()["bev"],
+        "config": {"preset": cfg.preset, "generate": cfg.to_dict()["generate"] | {"workers": None}, "drive": cfg.to_dict()["drive"],
+                   "bev": cfg.to_dict()["bev"],
                    "town": cfg.to_dict()["town"], "rig": cfg.to_dict()["rig"]},
     }
 
@@ -325,7 +344,10 @@ def generate_dataset(
 
     world = build_world(cfg, xodr_dir=xodr_dir, routes_file=routes_file, texture_cache=texture_cache, log=log)
     plans = plan_dataset(cfg, world.routes)
-    meta = manifest_meta(cfg, plans, rig_cal, xodr_dir=xodr_dir, routes_file=routes_file)
+    for p in plans:
+        key = (p.town, p.route_id)
+        world.states[key] = frame_states(cfg, world.routes[key], p.frames, world.drives.get(key))
+    meta = manifest_meta(cfg, plans, rig_cal, xodr_dir=xodr_dir, routes_file=routes_file, states=world.states)
     out.mkdir(parents=True, exist_ok=True)
     _clean_temp_root(out)
     manifest = out / fmt.MANIFEST
@@ -339,7 +361,7 @@ def generate_dataset(
         fmt.write_manifest(out, meta)
 
     # which frames are still to do
-    tasks: list[tuple[str, str, int, list[int], list[float]]] = []
+    tasks: list[tuple[str, str, int, list[int]]] = []
     pending: dict[tuple[str, int], int] = {}
     todo_frames: dict[tuple[str, int], int] = {}
     for p in plans:
@@ -348,14 +370,13 @@ def generate_dataset(
             continue
         _clean_temp(rdir)
         fmt.write_calibration(rdir, rig_cal)
-        svals = frame_positions(p.length_m, p.frames)
         missing = [k for k in range(p.frames) if not all(f.is_file() for f in frame_files(rdir, cameras, k))]
         key = (p.town, p.route_id)
         pending[key] = 0
         todo_frames[key] = len(missing)
         for i in range(0, len(missing), CHUNK_FRAMES):
             chunk = missing[i : i + CHUNK_FRAMES]
-            tasks.append((str(out), p.town, p.route_id, chunk, [float(svals[k]) for k in chunk]))
+            tasks.append((str(out), p.town, p.route_id, chunk))
             pending[key] += 1
 
     plan_by_key = {(p.town, p.route_id): p for p in plans}
@@ -365,7 +386,7 @@ def generate_dataset(
 
     def finish(key: tuple[str, int]) -> None:
         p = plan_by_key[key]
-        fmt.write_index(fmt.route_dir(out, *key), _index_frame(world.routes[key], p.frames))
+        fmt.write_index(fmt.route_dir(out, *key), index_frame(world.routes[key], world.states[key]))
 
     _WORLD = world
     try:

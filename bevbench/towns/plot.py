@@ -82,3 +82,43 @@ def plot_town(town: Town, routes: list[Route], out: str | Path, px_m: float = 0.
     fig.savefig(buf, format="png")
     plt.close(fig)
     atomic_write_bytes(out, buf.getvalue())
+
+
+def plot_label_conventions(town: Town, route: Route, s_m: float, out: str | Path, resolutions=(0.2, 0.4), pose=None) -> None:
+    """One frame's road / lane / route targets under the ``study`` and ``painted`` label conventions (rows) at
+    each BEV resolution (columns; 192 x 192 at 0.2 m/px and the same extent at the others), as an RGB picture:
+    road grey, lane white, route translucent blue. ``pose`` (x, y, yaw) defaults to the ego on the route."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bevbench.config import BevConfig
+    from bevbench.geometry import BevGrid
+    from bevbench.io import atomic_write_bytes
+    from bevbench.towns.bev import BevTargets
+
+    fig, axes = plt.subplots(2, len(resolutions), figsize=(3.3 * len(resolutions), 7.0), squeeze=False)
+    for i, labels in enumerate(("study", "painted")):
+        for j, res in enumerate(resolutions):
+            size = int(round(192 * 0.2 / res))
+            off = int(round(40 * 0.2 / res))
+            cfg = BevConfig(height=size, width=size, resolution=res, ego_offset_px=off, labels=labels)
+            t = BevTargets(town, BevGrid(size, size, res, off), cfg).targets(route, s_m, pose=pose)
+            img = np.full((size, size, 3), 24, np.float32)
+            img[t[0] > 0] = (96, 96, 96)
+            img[t[2] > 0] = img[t[2] > 0] * 0.45 + np.array([40, 110, 235], np.float32) * 0.55
+            img[t[1] > 0] = (250, 250, 250)
+            ax = axes[i, j]
+            ax.imshow(img.astype(np.uint8), interpolation="nearest")
+            ax.set_title(f"{labels}: {res:g} m/px ({size} x {size})", fontsize=9)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.suptitle(f"{town.name} route {route.route_id:02d} at s = {s_m:.0f} m: road grey, lane white, route blue", fontsize=9)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(out, buf.getvalue())

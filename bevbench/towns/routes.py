@@ -417,25 +417,39 @@ def procedural_weather(route_id: int, seed: int = 0) -> dict[str, float]:
     }
 
 
-def load_routes(town: Town, routes_file: str | Path | None = None, route_ids: list[int] | None = None) -> list[Route]:
+def load_routes(town: Town, routes_file=None, route_ids: list[int] | None = None) -> list[Route]:
     """Routes of ``town``: its 10 embedded procedural routes (ids 0..9) when ``routes_file`` is None, else the
-    leaderboard XML's routes whose ``town`` attribute equals ``town.name``; densified at 1 m (module docstring).
-    ``route_ids`` selects some (an unknown id is a BevbenchError listing the available ones)."""
+    leaderboard XMLs' routes whose ``town`` attribute equals ``town.name`` (``routes_file``: one path or a list,
+    e.g. ``routes_training.xml`` and ``routes_testing.xml``; the same town and id in two files is an error);
+    densified at 1 m (module docstring). ``route_ids`` selects some (an unknown id is a BevbenchError listing
+    the available ones)."""
     if routes_file is None:
-        specs = [{"id": rid, "keypoints": kps, "weather": procedural_weather(rid)} for rid, kps in procedural_routes(town)]
+        specs = [{"id": rid, "keypoints": kps, "weather": procedural_weather(rid), "source": f"{town.name} (procedural routes)"}
+                 for rid, kps in procedural_routes(town)]
         source = f"{town.name} (procedural routes)"
     else:
-        specs = [r for r in read_routes_xml(routes_file) if r["town"] == town.name]
-        source = routes_file
+        files = [routes_file] if isinstance(routes_file, (str, Path)) else list(routes_file)
+        specs, seen = [], {}
+        for f in files:
+            for r in read_routes_xml(f):
+                if r["town"] != town.name:
+                    continue
+                if r["id"] in seen:
+                    raise BevbenchError(f"{town.name} route {r['id']} is also in {seen[r['id']]}", path=f, field="route.id")
+                seen[r["id"]] = str(f)
+                specs.append(r | {"source": f})
+        source = ", ".join(str(f) for f in files)
         if not specs:
-            raise BevbenchError(f"no route with town={town.name!r}", path=routes_file, field="route.town")
+            raise BevbenchError(f"no route with town={town.name!r}", path=source, field="route.town")
     if route_ids is not None:
         have = {r["id"]: r for r in specs}
         missing = [i for i in route_ids if i not in have]
         if missing:
             raise BevbenchError(f"route ids {missing} not found; available: {sorted(have)}", path=source, field="route.id")
         specs = [have[i] for i in route_ids]
-    return [make_route(town, r["id"], r["keypoints"], r["weather"], source) for r in specs]
+    else:
+        specs = sorted(specs, key=lambda r: r["id"])
+    return [make_route(town, r["id"], r["keypoints"], r["weather"], r["source"]) for r in specs]
 
 
 # ----------------------------------------------------------------------------------------------- poses
