@@ -1,0 +1,62 @@
+"""``bevbench robustness``: every model of a sweep under test-time corruptions (see :mod:`bevbench.robustness`)."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    from bevbench.robustness.catalogue import CATALOGUE, SCENES
+
+    p = subparsers.add_parser(
+        "robustness",
+        help="evaluate every model of a sweep under camera failures, calibration errors, image corruptions, scene shifts",
+        description="Evaluate every child of a sweep (default: the latest) on one town under a catalogue of test-time "
+        "corruptions at three severities and write robustness.md/.tex/.csv/.png/.json into the sweep's report folder "
+        "for that town (docs/robustness.md). Corruptions: " + ", ".join(CATALOGUE) + ".",
+    )
+    p.add_argument("--town", required=True, help="the evaluated town, e.g. Town02 (all its routes in the dataset)")
+    p.add_argument("--sweep", default=None, metavar="RUN_ID", help="parent run id of the sweep (default: the latest sweep)")
+    p.add_argument("--corruptions", nargs="+", default=None, metavar="NAME", help="corruptions to run (default: all but the scene shifts)")
+    p.add_argument("--severities", nargs="+", default=None, metavar="S", help="severities 1..3 (default: 1 2 3)")
+    p.add_argument("--frames", type=int, default=0, metavar="N", help="frames evaluated, evenly spaced over the town's routes (default: all)")
+    p.add_argument("--camera", default=None, metavar="NAME", help="camera-crash / camera-removed start at this camera (default: each camera in turn)")
+    p.add_argument("--scene", action="append", default=[], metavar="NAME[:S]=DIR",
+                   help=f"a re-rendered dataset of the town for a scene shift ({', '.join(SCENES)}); repeatable")
+    p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: reports/<sweep id>/<town>/)")
+    p.add_argument("--data", default=None, metavar="DIR", help="dataset folder (default: the one recorded on the sweep)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw of the corruptions (default 0)")
+    p.add_argument("--batch-size", type=int, default=8, help="frames per batch (default 8)")
+    p.add_argument("--workers", type=int, default=2, help="loader worker processes applying the image corruptions (default 2)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads of the main process (default: torch's; 1 is faster on a busy 2-core machine)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
+    p.add_argument("--no-log", action="store_true", help="log nothing to MLflow (no metrics on the children, no files on the parent)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from bevbench.robustness.catalogue import make_selection
+    from bevbench.robustness.runner import run_robustness
+
+    selection = make_selection(args.corruptions, args.severities, args.camera, args.scene)
+    result = run_robustness(
+        args.town,
+        sweep_id=args.sweep,
+        selection=selection,
+        frames=args.frames,
+        out=args.out,
+        data_dir=args.data,
+        tracking_uri=args.tracking_uri,
+        seed=args.seed,
+        batch_size=args.batch_size,
+        workers=args.workers,
+        threads=args.threads,
+        log_to_mlflow=not args.no_log,
+        progress=True,
+    )
+    for model, s in result.summary.items():
+        print(f"{model:>16}: clean mIoU {s['clean_mean_iou']:.3f}  mRR {s['mrr']:.3f}  worst {s['worst'] or '-'} ({s['worst_rr']:.2f})")
+    for note in result.notes:
+        print(f"note: {note}")
+    rt = result.runtime
+    print(f"wrote {len(result.files)} files to {result.out_dir} ({result.frames} frames, {rt['wall_s']:.0f} s wall, {rt['cpu_s']:.0f} s CPU)")
+    return 0

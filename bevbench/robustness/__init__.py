@@ -1,0 +1,12 @@
+"""Robustness benchmark: every model of a sweep under test-time corruptions (``bevbench robustness``).
+
+* :mod:`~bevbench.robustness.catalogue`: the corruptions, their groups and three severities, the planning of
+  per-model instances (camera variants, not-applicable cases).
+* :mod:`~bevbench.robustness.ops`: how each corruption changes the input (albumentations image filters in the
+  loader workers, sensor failures and calibration errors on one model's batch).
+* :mod:`~bevbench.robustness.cache`: per-image backbone feature reuse for the CVT.
+* :mod:`~bevbench.robustness.runner`: loads the sweep's models once and evaluates them pass by pass.
+* :mod:`~bevbench.robustness.outputs`: tables, figure, JSON, MLflow metrics, the section of ``report.md``.
+
+See docs/robustness.md.
+"""

@@ -1,0 +1,350 @@
+"""Tables, figure, JSON and MLflow logging of a robustness run, and its section of ``report.md``.
+
+Files (in the report folder of the town, ``reports/<sweep id>/<town>/``)::
+
+    robustness.md | .tex   summary per model (clean IoU, mean resilience rate per channel, per group, overall,
+                           worst corruption) and the mean IoU of every model under every corruption
+    robustness.csv         every result: per model, corruption, severity and camera variant ("all" = the mean
+                           over variants), IoU and resilience rate per channel
+    robustness.png         IoU per channel against severity (0 = clean), one line per model, a panel per corruption
+    robustness.json        the same numbers, the catalogue's parameters, the runtime, the notes
+
+**Resilience rate** (RoboBEV): RR = IoU under the corruption / clean IoU on the same frames, per channel. The
+mean resilience rate (mRR) of a channel is the mean over corruptions of the mean over severities; the overall
+mRR is the mean of the three channels' mRR. Not-applicable results are left out (never counted as zero).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only (before pyplot is imported by the report's figures)
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from bevbench.data import format as fmt  # noqa: E402
+from bevbench.robustness import catalogue as cat  # noqa: E402
+
+#: Channel headings as in the report's IoU tables (route = the paper's "Trajectory").
+HEADINGS = {"road": "Road", "route": "Trajectory", "lane": "Lane"}
+CHANNELS = tuple(fmt.CHANNELS)
+FILES = ("robustness.md", "robustness.tex", "robustness.csv", "robustness.png", "robustness.json")
+START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
+
+
+# ----------------------------------------------------------------------------------------------- numbers
+def aggregate(rows: pd.DataFrame) -> pd.DataFrame:
+    """One row per model, corruption and severity: IoU per channel averaged over the camera variants, the
+    resilience rate per channel (``rr_<channel>``), ``mean_iou`` and ``rr`` (means over the channels)."""
+    ious = [f"iou_{c}" for c in CHANNELS]
+    keys = ["model", "group", "corruption", "severity"]
+    ok = rows[rows["applicable"]]
+    agg = ok.groupby(keys, sort=False)[ious].mean().reset_index()
+    agg["variants"] = ok.groupby(keys, sort=False).size().to_numpy()
+    agg["applicable"] = True
+    agg["note"] = ok.groupby(keys, sort=False)["note"].first().to_numpy()
+    na = rows[~rows["applicable"]].drop_duplicates(keys)
+    na = na[~na.set_index(keys).index.isin(agg.set_index(keys).index)]
+    agg = pd.concat([agg, na[keys + ious + ["applicable", "note"]].assign(variants=0)], ignore_index=True)
+    clean = agg[agg["corruption"] == "clean"].set_index("model")
+    for c in CHANNELS:
+        base = agg["model"].map(clean[f"iou_{c}"])
+        agg[f"rr_{c}"] = np.where(base > 0, agg[f"iou_{c}"] / base.where(base > 0), np.nan)
+    agg["mean_iou"] = agg[ious].mean(axis=1, skipna=False)
+    agg["rr"] = agg[[f"rr_{c}" for c in CHANNELS]].mean(axis=1)
+    order = {n: i for i, n in enumerate(["clean", *cat.CATALOGUE])}
+    agg["_o"] = agg["corruption"].map(order)
+    return agg.sort_values(["model", "_o", "severity"], kind="stable").drop(columns="_o").reset_index(drop=True)
+
+
+def _mrr(part: pd.DataFrame, col: str) -> float:
+    """Mean over corruptions of the mean over severities of ``col`` (NaN-skipping; NaN when nothing)."""
+    per = part.groupby("corruption")[col].mean().dropna()
+    return float(per.mean()) if len(per) else math.nan
+
+
+def summary(agg: pd.DataFrame, models: list[str]) -> dict[str, dict[str, Any]]:
+    """Per model: clean IoU per channel and mean, mRR per channel / overall / per group, worst corruption."""
+    out = {}
+    for m in models:
+        a = agg[agg["model"] == m]
+        clean = a[a["corruption"] == "clean"].iloc[0]
+        cor = a[(a["corruption"] != "clean") & a["applicable"]]
+        s: dict[str, Any] = {f"clean_iou_{c}": float(clean[f"iou_{c}"]) for c in CHANNELS}
+        s["clean_mean_iou"] = float(clean["mean_iou"])
+        for c in CHANNELS:
+            s[f"mrr_{c}"] = _mrr(cor, f"rr_{c}")
+        vals = [s[f"mrr_{c}"] for c in CHANNELS if np.isfinite(s[f"mrr_{c}"])]
+        s["mrr"] = float(np.mean(vals)) if vals else math.nan
+        for g in cat.GROUPS:
+            s[f"mrr_{g}"] = _mrr(cor[cor["group"] == g], "rr")
+        per = cor.groupby("corruption")["rr"].mean().dropna()
+        s["worst"] = str(per.idxmin()) if len(per) else ""
+        s["worst_rr"] = float(per.min()) if len(per) else math.nan
+        s["not_applicable"] = sorted(set(a.loc[~a["applicable"], "corruption"]))
+        out[m] = s
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- tables
+def _f(v: float, digits: int = 3) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _summary_rows(summ: dict[str, dict[str, Any]], groups: list[str]) -> tuple[list[str], list[list[str]]]:
+    head = ["Model", "Clean mIoU", *[f"mRR {HEADINGS[c]}" for c in HEADINGS], "mRR", *[f"mRR {g}" for g in groups], "Worst corruption"]
+    rows = []
+    for m, s in summ.items():
+        worst = f"{s['worst']} ({_f(s['worst_rr'], 2)})" if s["worst"] else "–"
+        rows.append([m, _f(s["clean_mean_iou"]), *[_f(s[f"mrr_{c}"]) for c in HEADINGS], _f(s["mrr"]),
+                     *[_f(s[f"mrr_{g}"]) for g in groups], worst])
+    return head, rows
+
+
+def _detail_rows(agg: pd.DataFrame, models: list[str]) -> tuple[list[str], list[list[str]], list[list[bool]]]:
+    """Rows: clean, then each corruption and severity; cells: mean IoU (resilience rate) per model."""
+    head = ["Corruption", "Severity", *models]
+    keys = agg[["corruption", "severity"]].drop_duplicates().itertuples(index=False)
+    rows, bold = [], []
+    for corr, sev in keys:
+        part = agg[(agg["corruption"] == corr) & (agg["severity"] == sev)].set_index("model")
+        vals = [float(part.at[m, "mean_iou"]) if m in part.index and part.at[m, "applicable"] else math.nan for m in models]
+        best = np.nanmax(vals) if np.isfinite(vals).any() else math.nan
+        cells = []
+        for m, v in zip(models, vals):
+            if m not in part.index:
+                cells.append("")
+            elif not part.at[m, "applicable"]:
+                cells.append("n/a")
+            elif corr == "clean":
+                cells.append(_f(v))
+            else:
+                cells.append(f"{_f(v)} ({_f(float(part.at[m, 'rr']), 2)})")
+        rows.append([corr, "–" if corr == "clean" else str(sev), *cells])
+        bold.append([False, False, *[bool(np.isfinite(v) and v == best) for v in vals]])
+    return head, rows, bold
+
+
+def markdown_table(head: list[str], rows: list[list[str]], bold: list[list[bool]] | None = None) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for i, r in enumerate(rows):
+        cells = [f"**{c}**" if bold and bold[i][j] and c else c for j, c in enumerate(r)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _tex(text: str) -> str:
+    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#")):
+        text = text.replace(a, b)
+    return text.replace("–", "--")
+
+
+def latex_table(head: list[str], rows: list[list[str]], caption: str, label: str, bold: list[list[bool]] | None = None) -> str:
+    lines = [r"\begin{table}[t]", r"\centering", r"\small", rf"\caption{{{_tex(caption)}}}", rf"\label{{{label}}}",
+             r"\begin{tabular}{l" + "r" * (len(head) - 1) + "}", r"\toprule", " & ".join(_tex(h) for h in head) + r" \\", r"\midrule"]
+    for i, r in enumerate(rows):
+        cells = [rf"\textbf{{{_tex(c)}}}" if bold and bold[i][j] and c else _tex(c) for j, c in enumerate(r)]
+        lines.append(" & ".join(cells) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
+    return "\n".join(lines) + "\n"
+
+
+def _groups(summ: dict[str, dict[str, Any]]) -> list[str]:
+    return [g for g in cat.GROUPS if any(np.isfinite(s[f"mrr_{g}"]) for s in summ.values())]
+
+
+def summary_markdown(summ: dict[str, dict[str, Any]]) -> str:
+    return markdown_table(*_summary_rows(summ, _groups(summ)))
+
+
+# ----------------------------------------------------------------------------------------------- figure
+def figure(agg: pd.DataFrame, models: list[str], title: str):
+    """IoU per channel against severity (x = 0 is clean), one line per model, one panel row per corruption."""
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from bevbench.report.figures import model_color
+
+    corrs = [c for c in cat.CATALOGUE if c in set(agg["corruption"])]
+    n = max(1, len(corrs))
+    blocks = 2 if n > 6 else 1
+    nrows = math.ceil(n / blocks)
+    height = 1.75 * nrows + 0.9
+    fig, axes = plt.subplots(nrows, 3 * blocks, figsize=(2.35 * 3 * blocks, height), squeeze=False)
+    top = {c: max(1e-3, float(np.nanmax(agg[f"iou_{c}"].to_numpy(dtype=float))) if agg[f"iou_{c}"].notna().any() else 1e-3) for c in CHANNELS}
+    for i, corr in enumerate(corrs):
+        r, b = i % nrows, i // nrows
+        for j, ch in enumerate(HEADINGS):
+            ax = axes[r][3 * b + j]
+            for m in models:
+                a = agg[agg["model"] == m]
+                d = a[(a["corruption"] == corr) & a["applicable"]].sort_values("severity")
+                if d.empty:
+                    continue
+                clean = float(a.loc[a["corruption"] == "clean", f"iou_{ch}"].iloc[0])
+                ax.plot([0, *d["severity"]], [clean, *d[f"iou_{ch}"]], marker="o", ms=3, lw=1.3, color=model_color(m))
+            ax.set_title(f"{corr} · {HEADINGS[ch].lower()}", fontsize=8.5)
+            ax.set_xticks([0, 1, 2, 3], ["clean", "1", "2", "3"], fontsize=7)
+            ax.tick_params(axis="y", labelsize=7)
+            ax.set_xlim(-0.2, 3.2)
+            ax.set_ylim(0, top[ch] * 1.08)
+            ax.grid(alpha=0.3, lw=0.5)
+            if j == 0:
+                ax.set_ylabel("IoU", fontsize=8)
+    for i in range(len(corrs), nrows * blocks):
+        r, b = i % nrows, i // nrows
+        for j in range(3):
+            axes[r][3 * b + j].axis("off")
+    handles = [Line2D([], [], color=model_color(m), marker="o", ms=4, lw=1.5, label=m) for m in models]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(models), 6), fontsize=9, frameon=False)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0.4 / height, 1, 1 - 0.3 / height))
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- writing
+def _clean_json(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _clean_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean_json(x) for x in v]
+    if isinstance(v, (np.floating, float)):
+        return None if not np.isfinite(v) else float(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.bool_,)):
+        return bool(v)
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+def write_outputs(result) -> list[Path]:
+    """Write the five files of the module docstring into ``result.out_dir`` (and refresh an existing
+    ``report.md``'s Robustness section). Returns the paths (also appended to ``result.files``)."""
+    from bevbench.report.figures import save_png
+
+    out = Path(result.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    models = list(result.models)
+    agg = aggregate(result.rows)
+    summ = summary(agg, models)
+    result.aggregate, result.summary = agg, summ
+    groups = _groups(summ)
+    sh, sr = _summary_rows(summ, groups)
+    dh, dr, db = _detail_rows(agg, models)
+    rt = result.runtime
+    what = (f"Sweep `{result.sweep.parent_name}` (parent run `{result.sweep.parent_id}`), {result.town}, "
+            f"{result.frames} frames, seed {result.seed}; {rt['wall_s']:.0f} s wall, {rt['cpu_s']:.0f} s CPU.")
+    md = [f"# Robustness on {result.town}", "", what, "",
+          "Resilience rate (RR) = IoU under the corruption / clean IoU on the same frames; mRR = mean over corruptions "
+          "of the mean over severities (overall: mean of the three channels). n/a = not applicable, left out of the means.",
+          "", "## Summary", "", markdown_table(sh, sr),
+          "## Mean IoU of the three channels (RR in parentheses)", "",
+          "Best model per row in bold; per-channel values and every camera variant in [robustness.csv](robustness.csv).", "",
+          markdown_table(dh, dr, db), "![IoU against severity](robustness.png)", ""]
+    if result.notes:
+        md += ["## Notes", "", *[f"- {n}" for n in result.notes], ""]
+    tex = latex_table(sh, sr, f"Mean resilience rate per model on {result.town}", f"tab:robustness-summary-{result.town.lower()}")
+    tex += "\n" + latex_table(dh, dr, f"Mean IoU under each corruption on {result.town} (resilience rate in parentheses)",
+                              f"tab:robustness-{result.town.lower()}", db)
+    variants = result.rows[result.rows["variant"] != "all"]  # the camera sets of camera-crash / camera-removed
+    csv = pd.concat([agg.assign(variant="all"), variants.drop(columns=["run_id"])], ignore_index=True)
+    csv = csv[["model", "group", "corruption", "severity", "variant", "applicable", *[f"iou_{c}" for c in CHANNELS],
+               *[f"rr_{c}" for c in CHANNELS], "mean_iou", "rr", "variants", "note"]]
+    files = {
+        "robustness.md": "\n".join(md) + "\n",
+        "robustness.tex": tex,
+        "robustness.csv": csv.to_csv(index=False),
+    }
+    paths = []
+    for name, text in files.items():
+        fmt.atomic_write_text(out / name, text)
+        paths.append(out / name)
+    paths.append(save_png(figure(agg, models, f"{result.town}: IoU against corruption severity ({result.frames} frames)"), out / "robustness.png"))
+    meta = {
+        "sweep": result.sweep.parent_id, "sweep_name": result.sweep.parent_name, "town": result.town, "frames": result.frames,
+        "seed": result.seed, "corruptions": result.selection.corruptions, "severities": result.selection.severities,
+        "camera": result.selection.camera, "scenes": {f"{n}:{s}": d for (n, s), d in result.selection.scenes.items()},
+        "catalogue": {n: {"group": c.group, "levels": list(c.levels), "unit": c.unit, "doc": c.doc, "albumentations": c.library}
+                      for n, c in cat.CATALOGUE.items() if n in result.selection.corruptions},
+        "models": models, "summary": summ, "runtime": rt, "notes": result.notes,
+        "results": agg.to_dict(orient="records"), "variants": result.rows.to_dict(orient="records"),
+        "files": [*FILES],
+    }
+    fmt.atomic_write_text(out / "robustness.json", json.dumps(_clean_json(meta), indent=2, sort_keys=True) + "\n")
+    paths.append(out / "robustness.json")
+    result.files.extend(paths)
+    update_report_md(out)
+    return paths
+
+
+def report_section(out_dir: str | Path) -> list[str]:
+    """Lines of the Robustness section of ``report.md`` (between markers), or [] without ``robustness.json``."""
+    path = Path(out_dir) / "robustness.json"
+    if not path.is_file():
+        return []
+    meta = json.loads(path.read_text())
+    summ = {m: {k: (math.nan if v is None else v) for k, v in s.items()} for m, s in meta["summary"].items()}
+    rt = meta.get("runtime", {})
+    return [START, "## Robustness", "",
+            f"Every model under {len(meta['corruptions'])} test-time corruptions at severities "
+            f"{', '.join(map(str, meta['severities']))} on {meta['frames']} frames "
+            f"({rt.get('wall_s', float('nan')):.0f} s). Mean resilience rate (mRR: corrupted / clean IoU, mean over "
+            "corruptions of the mean over severities) per channel and group; details in [robustness.md](robustness.md) "
+            "([LaTeX](robustness.tex), [CSV](robustness.csv)).", "",
+            summary_markdown(summ), "![IoU against severity](robustness.png)", "", END, ""]
+
+
+def update_report_md(out_dir: str | Path) -> bool:
+    """Put the current Robustness section into an existing ``report.md`` (replacing an older one, else
+    before its Notes, else at the end). False when there is no ``report.md``."""
+    path = Path(out_dir) / "report.md"
+    if not path.is_file():
+        return False
+    text = path.read_text()
+    section = "\n".join(report_section(out_dir))
+    if START in text and END in text:
+        text = re.sub(re.escape(START) + r".*?" + re.escape(END) + r"\n?", lambda _: section, text, flags=re.S)
+    elif "\n## Notes\n" in text:
+        text = text.replace("\n## Notes\n", "\n" + section + "\n## Notes\n", 1)
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    fmt.atomic_write_text(path, text)
+    return True
+
+
+def log_to_mlflow(result) -> None:
+    """``{town}-robust/{corruption}-{severity}/iou_<channel>`` (and ``clean``, ``mrr``, ``mrr_<channel>``) on
+    each child run; the files onto the sweep's parent run under ``report/<town>/``."""
+    import time
+
+    from mlflow.entities import Metric
+
+    client = result.sweep.client()
+    now = int(time.time() * 1000)
+    prefix = f"{result.town}-robust"
+    run_ids = dict(zip(result.rows["model"], result.rows["run_id"]))
+    for m in result.models:
+        a = result.aggregate[(result.aggregate["model"] == m) & result.aggregate["applicable"]]
+        metrics = []
+        for r in a.itertuples(index=False):
+            key = "clean" if r.corruption == "clean" else f"{r.corruption}-{r.severity}"
+            for c in CHANNELS:
+                v = getattr(r, f"iou_{c}")
+                if np.isfinite(v):
+                    metrics.append(Metric(f"{prefix}/{key}/iou_{c}", float(v), now, 0))
+        s = result.summary[m]
+        for k in ("mrr", *[f"mrr_{c}" for c in CHANNELS]):
+            if np.isfinite(s[k]):
+                metrics.append(Metric(f"{prefix}/{k}", float(s[k]), now, 0))
+        for i in range(0, len(metrics), 900):
+            client.log_batch(run_ids[m], metrics=metrics[i:i + 900])
+        client.set_tag(run_ids[m], f"robust.{result.town}.frames", str(result.frames))
+    for p in result.files:
+        client.log_artifact(result.sweep.parent_id, str(p), f"report/{result.town}")

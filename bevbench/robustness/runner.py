@@ -1,0 +1,385 @@
+"""Evaluate every child of a sweep under the corruption catalogue on one town.
+
+One loader walks the frames once per *pass*; each batch is fed to every model (each loaded once):
+
+* **pass 0, clean images**: the clean evaluation plus every sensor and calibration instance, which only change
+  one model's batch (:func:`bevbench.robustness.ops.apply_instance`). For the CVT a
+  :class:`~bevbench.robustness.cache.FeatureCache` reuses the backbone features of unchanged and black images,
+  so these instances cost little more than the network after the backbone.
+* **one pass per image corruption and severity**: the albumentations corruption is applied in the loader
+  workers (:class:`~bevbench.robustness.ops.ImageCorruptor`), the same corrupted frames for every model.
+* **one pass per rendered scene shift**: the same frames from the re-rendered dataset.
+
+Before the passes each model is probed on one batch: a model whose output does not change when K and E are
+perturbed (the UNet, which takes no calibration) gets its clean prediction for the calibration instances; a
+model that cannot run with one camera fewer (the UNet stacks a fixed number of cameras) has ``camera-removed``
+reported as not applicable, never zero-filled. IoU is dataset-level per channel (``BevIoU``, torchmetrics) over
+the chosen frames, at each model's own threshold.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import resource
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from bevbench.data import format as fmt
+from bevbench.errors import BevbenchError
+from bevbench.robustness import catalogue as cat
+from bevbench.robustness.cache import FeatureCache, attach
+from bevbench.robustness.ops import ImageCorruptor, apply_instance, translation_error, yaw_error
+
+log = logging.getLogger(__name__)
+
+CHANNEL_NAMES = tuple(fmt.CHANNELS)
+
+
+@dataclass
+class LoadedModel:
+    """One child of the sweep, loaded once: its network, cameras (and their positions in the loaded set)."""
+
+    label: str
+    run_id: str
+    module: Any
+    cameras: list[str]
+    threshold: float
+    index: list[int] = field(default_factory=list)  # positions of ``cameras`` in the loader's camera list
+    cache: FeatureCache | None = None
+    calibration_free: bool = False  # output unchanged under perturbed K and E (checked on a batch)
+    fixed_cameras: str = ""  # why the model cannot run with fewer cameras ("" = it can)
+
+
+@dataclass
+class Pass:
+    """One walk over the frames: ``kind`` clean | image | scene, its dataset index and corruption."""
+
+    kind: str
+    data: int = 0
+    corruption: str = "clean"
+    severity: int = 0
+    seconds: float = 0.0  # model time in the main process (wall)
+
+
+@dataclass
+class RobustnessResult:
+    """What :func:`run_robustness` measured (``rows``: one per model, instance and camera variant)."""
+
+    sweep: Any
+    town: str
+    out_dir: Path
+    rows: pd.DataFrame
+    frames: int
+    selection: cat.Selection
+    runtime: dict[str, Any]
+    models: list[str]
+    notes: list[str] = field(default_factory=list)
+    files: list[Path] = field(default_factory=list)
+    seed: int = 0
+
+
+# ----------------------------------------------------------------------------------------------- loading
+def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
+    """Every child with a checkpoint, loaded once (eval mode); none at all is a :class:`BevbenchError`."""
+    from bevbench.data.datamodule import camera_names
+    from bevbench.report import tables as T
+    try:
+        from bevbench.report.inference import find_checkpoint
+    except ImportError:  # older layout: everything in build.py
+        from bevbench.report.build import find_checkpoint  # type: ignore[attr-defined,no-redef]
+    from bevbench.training.module import load_checkpoint
+
+    out, missing = [], []
+    for label in T.order_models(sweep.runs["label"]):
+        run = sweep.runs[sweep.runs["label"] == label].sort_values("seed").iloc[0]
+        ckpt = find_checkpoint(sweep, run, cache_dir)
+        if ckpt is None:
+            missing.append(label)
+            continue
+        module = load_checkpoint(ckpt).eval()
+        cams = camera_names(module.cfg.loader)
+        out.append(LoadedModel(label, str(run["run_id"]), module, cams, float(module.threshold)))
+    if not out:
+        raise BevbenchError(f"sweep {sweep.parent_id} has no checkpoint for any child ({', '.join(missing)}): "
+                            "nothing to evaluate (artifact checkpoints/best.ckpt or best.ckpt in the run folder)", field="--sweep")
+    if missing:
+        notes.append(f"no checkpoint for {', '.join(missing)}: left out")
+    sizes = {(int(m.module.cfg.loader.image_height), int(m.module.cfg.loader.image_width)) for m in out}
+    if len(sizes) > 1:
+        raise BevbenchError(f"the children load images at different sizes {sorted(sizes)}; evaluate them separately", field="--sweep")
+    return out
+
+
+class PassDataset(torch.utils.data.Dataset):
+    """``dataset[(pass, i)]``: frame ``i`` of the pass's dataset (raw uint8), with the pass's image corruption
+    applied here, i.e. in the loader worker."""
+
+    def __init__(self, bases: list, passes: list[Pass], cameras: list[str], seed: int):
+        self.bases, self.cameras = bases, list(cameras)
+        self._data = [p.data for p in passes]
+        self.corruptors = [ImageCorruptor(p.corruption, p.severity, seed) if p.kind == "image" else None for p in passes]
+
+    def __len__(self) -> int:
+        return len(self.bases[0])
+
+    def __getitem__(self, key: tuple[int, int]) -> dict[str, Any]:
+        p, i = key
+        sample = self.bases[self._data[p]][i]
+        corrupt = self.corruptors[p]
+        if corrupt is not None:
+            imgs = corrupt(sample["images"].numpy(), self.cameras, sample["town"], sample["route"], sample["frame"])
+            sample["images"] = torch.from_numpy(imgs)
+        sample["pass"] = p
+        return sample
+
+
+def _collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    from bevbench.data.dataset import collate_batch
+
+    batch = collate_batch(samples)
+    batch["pass"] = [s["pass"] for s in samples]
+    return batch
+
+
+def _worker_init(_: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def frame_subset(n_total: int, frames: int) -> np.ndarray:
+    """Indices of ``frames`` frames evenly spaced over ``n_total`` (all when ``frames`` is 0 or too many)."""
+    if frames <= 0 or frames >= n_total:
+        return np.arange(n_total)
+    return np.unique(np.round(np.linspace(0, n_total - 1, frames)).astype(int))
+
+
+def _frame_ids(ds) -> list[tuple[str, int, int]]:
+    return [(r.town, r.route_id, int(f)) for r in ds.routes for f in r.frames]
+
+
+# ----------------------------------------------------------------------------------------------- probing
+def _model_batch(batch: dict[str, Any], m: LoadedModel) -> dict[str, Any]:
+    idx = torch.tensor(m.index)
+    out = {k: batch[k] for k in ("trajectory", "bev", "town", "route", "frame", "segment")}
+    for k in ("images", "intrinsics", "extrinsics"):
+        out[k] = batch[k].index_select(1, idx)
+    return out
+
+
+@torch.inference_mode()
+def probe(m: LoadedModel, batch: dict[str, Any]) -> None:
+    """Set ``m.calibration_free`` (same output under a 30 deg / 1 m / 1.5x-focal calibration change) and
+    ``m.fixed_cameras`` (the reason the model cannot run with one camera fewer, "" if it can)."""
+    mb = _model_batch(batch, m)
+    ref = m.module(mb)
+    bent = dict(mb, extrinsics=translation_error(yaw_error(mb["extrinsics"], m.cameras, 30.0), m.cameras, 1.0),
+                intrinsics=mb["intrinsics"] * torch.tensor([1.5, 1.5, 1.0]).view(3, 1))
+    m.calibration_free = bool(torch.equal(ref, m.module(bent)))
+    if len(m.cameras) > 1:
+        fewer = apply_instance(mb, m.cameras, cat.Instance("camera-removed", 1, (m.cameras[0],)))
+        try:
+            m.module(fewer)
+        except (BevbenchError, RuntimeError) as exc:
+            m.fixed_cameras = f"{m.module.cfg.model.name} takes exactly {len(m.cameras)} cameras in a fixed order ({exc})"
+
+
+def plan(models: list[LoadedModel], sel: cat.Selection) -> tuple[list[Pass], dict[str, list[list[cat.Instance]]], list[tuple[str, int, str]]]:
+    """Passes, and per model the instances of each pass; scene passes refer to ``scenes`` [(name, sev, dir)]."""
+    passes = [Pass("clean")]
+    for name in sel.corruptions:
+        if cat.CATALOGUE[name].group == "image":
+            passes += [Pass("image", 0, name, s) for s in sel.severities]
+    scenes = [(n, s, d) for (n, s), d in sorted(sel.scenes.items(), key=lambda kv: (list(cat.CATALOGUE).index(kv[0][0]), kv[0][1]))]
+    passes += [Pass("scene", i + 1, n, s) for i, (n, s, _) in enumerate(scenes)]
+    per_model: dict[str, list[list[cat.Instance]]] = {}
+    for m in models:
+        lists: list[list[cat.Instance]] = []
+        for p in passes:
+            if p.kind == "clean":
+                insts = [cat.CLEAN]
+                for name in sel.corruptions:
+                    if name in cat.BATCH_KINDS:
+                        for s in sel.severities:
+                            insts += cat.plan_instances(name, s, m.cameras, sel.camera, m.fixed_cameras)
+            else:
+                insts = [cat.Instance(p.corruption, p.severity)]
+            lists.append(insts)
+        per_model[m.label] = lists
+    return passes, per_model, scenes
+
+
+# ----------------------------------------------------------------------------------------------- main
+def run_robustness(
+    town: str,
+    *,
+    sweep_id: str | None = None,
+    selection: cat.Selection | None = None,
+    frames: int = 0,
+    out: str | Path | None = None,
+    data_dir: str | Path | None = None,
+    tracking_uri: str | None = None,
+    seed: int = 0,
+    batch_size: int = 8,
+    workers: int = 2,
+    threads: int = 0,
+    log_to_mlflow: bool = True,
+    progress: bool = False,
+) -> RobustnessResult:
+    """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
+    (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
+    ``log_to_mlflow`` is False, log ``{town}-robust/...`` metrics on each child and the files on the parent.
+    ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default)."""
+    from rich.progress import Progress
+
+    from bevbench.config import parse_route_list
+    from bevbench.data.datamodule import BevDataModule
+    from bevbench.data.dataset import finalize_batch
+    from bevbench.report.build import find_data_dir
+    from bevbench.report.data import load_sweep
+    from bevbench.robustness import outputs
+    from bevbench.training.metrics import BevIoU
+    from bevbench.training.run import routes_for
+
+    sel = selection or cat.make_selection()
+    if frames < 0:
+        raise BevbenchError(f"must be >= 0, got {frames}", field="--frames")
+    if batch_size <= 0 or workers < 0:
+        raise BevbenchError(f"batch size must be > 0 and workers >= 0, got {batch_size}, {workers}", field="--batch-size/--workers")
+    if threads < 0:
+        raise BevbenchError(f"must be >= 0, got {threads}", field="--threads")
+    if threads:
+        torch.set_num_threads(int(threads))
+    sweep = load_sweep(sweep_id, tracking_uri)
+    data = find_data_dir(sweep, data_dir)
+    if data is None:
+        raise BevbenchError("no dataset folder given or recorded on the sweep", field="--data")
+    spec = routes_for(data, town)
+    first = parse_route_list(spec)[0]
+    calib_path = fmt.route_dir(data, *first) / fmt.CALIBRATION
+    rig = list(fmt.read_calibration(fmt.route_dir(data, *first)))
+    if sel.camera is not None and sel.camera not in rig:
+        raise BevbenchError(f"unknown camera {sel.camera!r}; the rig has: {', '.join(rig)}", path=calib_path, field="--camera")
+
+    notes: list[str] = []
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    models = load_models(sweep, Path(tempfile.mkdtemp(prefix="bevbench-robust-")), notes)
+    cams = [c for c in rig if any(c in m.cameras for m in models)]
+    for m in models:
+        m.index = [cams.index(c) for c in m.cameras]
+    cfg = copy.deepcopy(models[0].module.cfg)
+    cfg.loader.camera_names = cams
+    cfg.loader.skip_bad = False
+    base = BevDataModule(cfg, data).split_dataset(spec, field="--town")
+    subset = frame_subset(len(base), int(frames))
+    ids = _frame_ids(base)
+    ids = [ids[i] for i in subset]
+
+    # probe each model on one batch, then plan the passes and instances
+    sample = _collate([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]])
+    sample = finalize_batch(sample)
+    for m in models:
+        probe(m, sample)
+        m.cache = attach(m.module.net)
+    passes, per_model, scenes = plan(models, sel)
+    bases = [torch.utils.data.Subset(base, subset.tolist())]
+    for name, sev, folder in scenes:
+        if not (Path(folder) / fmt.MANIFEST).is_file():
+            raise BevbenchError("not a bevbench dataset (no dataset.json)", path=folder, field=f"--scene {name}")
+        ds = BevDataModule(cfg, folder).split_dataset(spec, field=f"--scene {name}")
+        sids = _frame_ids(ds)
+        if len(sids) != len(_frame_ids(base)) or [sids[i] for i in subset] != ids:
+            raise BevbenchError(f"its {town} frames differ from those of {data} (render it with the same preset, "
+                                "routes and frame counts)", path=folder, field=f"--scene {name}")
+        bases.append(torch.utils.data.Subset(ds, subset.tolist()))
+
+    dataset = PassDataset(bases, passes, cams, seed)
+    n = len(subset)
+    batches = [[(p, int(i)) for i in range(a, min(a + batch_size, n))] for p in range(len(passes)) for a in range(0, n, batch_size)]
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=batches, num_workers=int(workers), collate_fn=_collate,
+        worker_init_fn=_worker_init if workers else None, prefetch_factor=2 if workers else None,
+    )
+    metrics: dict[tuple[str, cat.Instance], BevIoU] = {}
+    for m in models:
+        for insts in per_model[m.label]:
+            for inst in insts:
+                if inst.applicable:
+                    metrics[(m.label, inst)] = BevIoU(m.threshold)
+    n_forward = 0
+    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode():
+        task = bar.add_task(f"robustness {town}", total=len(batches))
+        for batch in loader:
+            p = batch.pop("pass")[0]
+            t0 = time.perf_counter()
+            batch = finalize_batch(batch)
+            for m in models:
+                mb = _model_batch(batch, m)
+                if m.cache is not None:
+                    m.cache.enabled = passes[p].kind == "clean"
+                clean_probs = None
+                for inst in per_model[m.label][p]:
+                    if not inst.applicable:
+                        continue
+                    if inst.group == "calibration" and m.calibration_free and clean_probs is not None:
+                        probs = clean_probs
+                    else:
+                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed)).float())  # [B,3,h,w]
+                        n_forward += 1
+                    if inst.corruption == "clean":
+                        clean_probs = probs
+                    metrics[(m.label, inst)].update(probs, mb["bev"])
+                if m.cache is not None:
+                    m.cache.clear()
+            passes[p].seconds += time.perf_counter() - t0
+            bar.update(task, advance=1, description=f"robustness {town}: {passes[p].corruption} {passes[p].severity or ''}")
+    del loader
+    kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+
+    rows = []
+    for m in models:
+        for insts in per_model[m.label]:
+            for inst in insts:
+                row = {"model": m.label, "run_id": m.run_id, "group": inst.group, "corruption": inst.corruption,
+                       "severity": inst.severity, "variant": inst.variant_name, "applicable": inst.applicable, "note": inst.reason}
+                if inst.applicable:
+                    values = metrics[(m.label, inst)].compute()
+                    row.update({f"iou_{c}": float(values[f"iou_{c}"]) for c in CHANNEL_NAMES})
+                    if inst.group == "calibration" and m.calibration_free:
+                        row["note"] = "= clean: the model's output does not depend on K and E (checked on a batch)"
+                else:
+                    row.update({f"iou_{c}": float("nan") for c in CHANNEL_NAMES})
+                rows.append(row)
+    for m in models:
+        if m.fixed_cameras and "camera-removed" in sel.corruptions:
+            notes.append(f"{m.label}: camera-removed not applicable: {m.fixed_cameras}")
+        if m.calibration_free and any(cat.CATALOGUE[c].group == "calibration" for c in sel.corruptions):
+            notes.append(f"{m.label}: calibration errors cannot change its output (it takes no K or E): its calibration rows equal clean")
+    cpu_children = (kids1.ru_utime + kids1.ru_stime) - (kids0.ru_utime + kids0.ru_stime)
+    runtime = {
+        "wall_s": time.perf_counter() - t_wall,
+        "cpu_s": time.process_time() - t_cpu + cpu_children,
+        "cpu_main_s": time.process_time() - t_cpu,
+        "cpu_workers_s": cpu_children,
+        "torch_threads": torch.get_num_threads(),
+        "workers": int(workers),
+        "batch_size": int(batch_size),
+        "forward_calls": n_forward,
+        "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
+        "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
+    }
+    out_dir = Path(out) if out else Path("reports") / sweep.parent_id / town
+    result = RobustnessResult(sweep, town, out_dir, pd.DataFrame(rows), n, sel, runtime, [m.label for m in models], notes, seed=int(seed))
+    outputs.write_outputs(result)
+    if log_to_mlflow:
+        outputs.log_to_mlflow(result)
+    return result

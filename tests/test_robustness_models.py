@@ -1,0 +1,112 @@
+"""The robustness runner's model-side pieces: the CVT runs with a camera removed, the UNet is reported not
+applicable; calibration errors cannot reach the UNet; the feature cache changes nothing but the cost; image
+corruptions are applied in the loader's dataset and change only the images."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bevbench.config import resolve
+from bevbench.data.datamodule import BevDataModule
+from bevbench.data.synthetic import write_synthetic_dataset
+from bevbench.robustness import catalogue as cat
+from bevbench.robustness.cache import attach
+from bevbench.robustness.ops import apply_instance
+from bevbench.robustness.runner import LoadedModel, Pass, PassDataset, frame_subset, plan, probe
+from bevbench.training.module import BevModule
+
+CAMS = ["left", "front", "right", "rear"]
+
+
+def _model(name: str) -> LoadedModel:
+    torch.manual_seed(0)
+    cfg = resolve("smoke", {"model.name": name, "loader.cameras": 4})
+    module = BevModule(cfg.to_dict()).eval()
+    return LoadedModel(f"{name}-l1-4cam", "run", module, list(CAMS), 0.5, index=[0, 1, 2, 3])
+
+
+@pytest.fixture(scope="module")
+def batch() -> dict:
+    cfg = resolve("smoke")
+    from bevbench.data.synthetic import rig_calibration
+
+    calib = rig_calibration(cfg.rig)
+    B, H, W = 2, cfg.loader.image_height, cfg.loader.image_width
+    g = torch.Generator().manual_seed(1)
+    return {
+        "images": torch.randn(B, 4, 3, H, W, generator=g),
+        "intrinsics": torch.tensor(np.stack([calib[c]["K"] for c in CAMS]), dtype=torch.float32).expand(B, -1, -1, -1).clone()
+        * torch.tensor([W / 256, H / 144, 1.0]).view(3, 1),
+        "extrinsics": torch.tensor(np.stack([calib[c]["E"] for c in CAMS]), dtype=torch.float32).expand(B, -1, -1, -1).clone(),
+        "trajectory": torch.zeros(B, 1, cfg.bev.height, cfg.bev.width),
+        "bev": torch.zeros(B, 3, cfg.bev.height, cfg.bev.width),
+        "town": ["Town02"] * B, "route": [0] * B, "frame": [0, 1], "segment": ["straight"] * B,
+    }
+
+
+def test_cvt_runs_with_a_camera_removed_and_uses_calibration(batch, one_torch_thread):
+    m = _model("cvt")
+    probe(m, batch)
+    assert m.fixed_cameras == "" and not m.calibration_free
+    inst = cat.plan_instances("camera-removed", 1, m.cameras, "front", m.fixed_cameras)[0]
+    assert inst.applicable and inst.variant == ("front",)
+    with torch.inference_mode():
+        full = m.module(batch)
+        fewer = m.module(apply_instance(batch, m.cameras, inst))
+    assert fewer.shape == full.shape and not torch.equal(fewer, full)
+
+
+def test_unet_camera_removed_is_not_applicable_and_calibration_cannot_reach_it(batch, one_torch_thread):
+    m = _model("unet")
+    probe(m, batch)
+    assert m.calibration_free
+    assert "exactly 4 cameras" in m.fixed_cameras
+    sel = cat.make_selection(["camera-removed", "extrinsic-yaw"], [1, 2])
+    passes, per_model, _ = plan([m], sel)
+    removed = [i for i in per_model[m.label][0] if i.corruption == "camera-removed"]
+    assert removed and all(not i.applicable and "exactly 4 cameras" in i.reason for i in removed)
+    with torch.inference_mode():  # the probe's claim: the UNet's output ignores K and E
+        a = m.module(batch)
+        b = m.module(apply_instance(batch, m.cameras, cat.Instance("extrinsic-yaw", 3)))
+    assert torch.equal(a, b)
+
+
+def test_feature_cache_gives_the_same_output_and_reuses_features(batch, one_torch_thread):
+    m = _model("cvt")
+    with torch.inference_mode():
+        plain = [m.module(apply_instance(batch, CAMS, inst)) for inst in
+                 (cat.CLEAN, cat.Instance("camera-crash", 1, ("front",)), cat.Instance("extrinsic-yaw", 2))]
+        cache = attach(m.module.net)
+        assert cache is not None and attach(_model("unet").module.net) is None
+        cache.enabled = True
+        cached = [m.module(apply_instance(batch, CAMS, inst)) for inst in
+                  (cat.CLEAN, cat.Instance("camera-crash", 1, ("front",)), cat.Instance("extrinsic-yaw", 2))]
+    for a, b in zip(plain, cached):
+        assert torch.allclose(a, b, atol=1e-4), (a - b).abs().max()
+    assert cache.misses == 8 + 1  # 2 frames x 4 cameras, then one black image; everything else reused
+    assert cache.hits == 7 + 8  # crash: 6 unchanged + the second black image; yaw: all 8
+
+
+def test_pass_dataset_applies_image_corruption_to_images_only(tmp_path):
+    cfg = resolve("smoke", {"loader.camera_names": CAMS})
+    root = write_synthetic_dataset(tmp_path / "d", [("Town02", 0)], 3, bev=cfg.bev)
+    base = BevDataModule(cfg, root).split_dataset("Town02:00")
+    passes = [Pass("clean"), Pass("image", 0, "fog", 2), Pass("image", 0, "gaussian-noise", 3)]
+    ds = PassDataset([base], passes, CAMS, seed=0)
+    for i in range(3):
+        clean, fog, noise = ds[(0, i)], ds[(1, i)], ds[(2, i)]
+        assert torch.equal(clean["images"], base[i]["images"])
+        for other in (fog, noise):
+            assert not torch.equal(other["images"], clean["images"])
+            assert other["images"].dtype == torch.uint8 and other["images"].shape == clean["images"].shape
+            for k in ("intrinsics", "extrinsics", "bev", "trajectory"):
+                assert torch.equal(other[k], clean[k]), k
+            assert (other["town"], other["route"], other["frame"]) == (clean["town"], clean["route"], clean["frame"])
+    assert torch.equal(PassDataset([base], passes, CAMS, seed=0)[(1, 2)]["images"], ds[(1, 2)]["images"])
+
+
+def test_frame_subset_is_evenly_spaced():
+    assert frame_subset(10, 0).tolist() == list(range(10))
+    assert frame_subset(10, 20).tolist() == list(range(10))
+    assert frame_subset(101, 5).tolist() == [0, 25, 50, 75, 100]
