@@ -8,7 +8,7 @@ import pytest
 import torch
 from torchvision.ops import sigmoid_focal_loss
 
-from bevbench.config import resolve
+from bevbench.config import PRESETS, apply_overrides, resolve
 from bevbench.errors import BevbenchError
 from bevbench.geometry import carla_matrix, intrinsics_from_fov, pixel_rays_ego
 from bevbench.models import MODELS, build_model, count_parameters
@@ -158,9 +158,69 @@ def test_cvt_non_square_grid_and_parameter_budget():
     with torch.no_grad():
         out = model(dict(make_batch(2), trajectory=torch.zeros(1, 1, 48, 40)))
     assert out.shape == (1, 3, 48, 40)
-    paper = resolve("paper")
-    full = build_model(paper.model, paper.bev, 4, (paper.loader.image_height, paper.loader.image_width))
-    assert 1.5e6 < count_parameters(full) < 2.5e6  # backbone 1.33 M + CVT head (docs/models.md)
+    for variant, lo, hi in (("study", 2.3e6, 2.45e6), ("fast", 1.95e6, 2.05e6)):  # docs/models.md: 2.36 M, 2.00 M
+        paper = resolve("paper", {"model.variant": variant})
+        full = build_model(paper.model, paper.bev, 4, (paper.loader.image_height, paper.loader.image_width))
+        assert lo < count_parameters(full) < hi, variant  # backbone 1.33 M + CVT head
+        assert count_parameters(full.backbone) == 1_329_260  # taps (2, 4) and (3, 4) keep the same four blocks
+
+
+def test_paper_preset_is_the_study_protocol():
+    cfg = resolve("paper")
+    m, t = cfg.model, cfg.train
+    assert (cfg.loader.image_height, cfg.loader.image_width) == (144, 256)  # the renders, no resize
+    assert (m.variant, m.cvt_image_height, m.cvt_image_width) == ("study", 0, 0)
+    assert m.cvt_taps == [2, 4] and m.cvt_refine_blocks == 2  # official reduction_2 / reduction_4, middle [2, 2]
+    assert (m.dim, m.heads, m.bev_query, m.decoder_channels) == (128, 4, 24, [128, 128, 64])
+    assert (cfg.bev.height, cfg.bev.width) == (192, 192) and m.bev_query * 2 ** len(m.decoder_channels) == 192
+    assert (t.lr, t.weight_decay, t.pct_start, t.div_factor, t.final_div_factor, t.epochs) == (4e-3, 1e-7, 0.3, 10, 10, 50)
+    assert resolve("paper").to_dict() == resolve("paper", {"model.variant": "study"}).to_dict()
+    model = build_model(m, cfg.bev, 4, (144, 256))
+    assert model.backbone.reductions == [4, 16] and model.backbone.channels == [32, 112] and model.input_hw is None
+
+
+def test_model_variant_is_a_bundle_explicit_keys_win():
+    fast = resolve("paper", {"model.variant": "fast"})
+    assert (fast.model.cvt_image_height, fast.model.cvt_image_width) == (112, 200)
+    assert fast.model.cvt_taps == [3, 4] and fast.model.decoder_channels == [64, 32, 16]
+    assert (fast.loader.image_height, fast.loader.image_width) == (144, 256)  # the data is the same
+    assert fast.flat()["model.variant"] == "fast"  # the logged config names the variant and its values
+    quick = resolve("quick")  # the quick preset uses the fast variant; its own keys apply on top
+    assert quick.model.variant == "fast" and quick.model.cvt_taps == [3, 4]
+    assert quick.model.decoder_channels == PRESETS["quick"]["model.decoder_channels"]  # not the variant's [64, 32, 16]
+    mixed = resolve("quick", {"model.cvt_taps": "2,4"})  # an explicit key overrides the variant's value
+    assert mixed.model.variant == "fast" and mixed.model.cvt_taps == [2, 4] and mixed.model.cvt_image_width == 200
+    study = resolve("quick", {"model.variant": "study"})  # the user's variant beats the preset's
+    assert (study.model.variant, study.model.cvt_taps, study.model.cvt_image_height) == ("study", [2, 4], 0)
+    assert study.model.decoder_channels == quick.model.decoder_channels  # quick's own key still applies
+    switched = apply_overrides(quick, {"model.variant": "study"})  # e.g. a sweep entry: the whole bundle switches
+    assert (switched.model.cvt_taps, switched.model.cvt_image_width, switched.model.decoder_channels) == ([2, 4], 0, [128, 128, 64])
+    assert apply_overrides(CFG, {"model.variant": "study"}).to_dict() == CFG.to_dict()  # same variant: no change
+    with pytest.raises(BevbenchError, match=r"model\.variant.*'turbo'.*fast, study"):
+        resolve("paper", {"model.variant": "turbo"})
+    with pytest.raises(BevbenchError, match="model.cvt_image_height"):
+        build_model(model_cfg("cvt", cvt_image_height=32, cvt_image_width=0), CFG.bev, 4, (H, W))
+
+
+def test_fast_variant_resizes_inside_with_rays_of_the_input_pixels():
+    """The CVT's own resize = the loader resizing images and rescaling K: same rays, same output."""
+    torch.manual_seed(0)
+    model = build_model(model_cfg("cvt", cvt_image_height=H // 2, cvt_image_width=W // 2, cvt_taps=[3, 4]),
+                        CFG.bev, 4, (H, W)).eval()
+    seen = []
+    model.backbone.register_forward_pre_hook(lambda mod, args: seen.append(tuple(args[0].shape[-2:])))
+    batch = make_batch(4, seed=3)
+    small = dict(batch)
+    small["images"] = torch.nn.functional.interpolate(batch["images"].flatten(0, 1), size=(H // 2, W // 2), mode="bilinear",
+                                                      align_corners=False, antialias=True).reshape(1, 4, 3, H // 2, W // 2)
+    small["intrinsics"] = batch["intrinsics"] * torch.tensor([0.5, 0.5, 1.0])[:, None]  # K of the half-size images
+    with torch.no_grad():
+        out, ref = model(batch), model(small)
+    assert seen == [(H // 2, W // 2)] * 2
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    wrong = dict(small, intrinsics=batch["intrinsics"])  # K not matching the images: different rays, different output
+    with torch.no_grad():
+        assert (model(wrong) - ref).abs().max() > 1e-5
 
 
 def test_unet_trains_and_checks_camera_count():

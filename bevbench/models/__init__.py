@@ -55,6 +55,10 @@ def _check(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int, image
         positive_list(model_cfg.decoder_channels, "model.decoder_channels")
         if not model_cfg.cvt_taps:
             raise BevbenchError("needs at least one backbone tap", field="model.cvt_taps")
+        hw = (int(model_cfg.cvt_image_height), int(model_cfg.cvt_image_width))
+        if min(hw) < 0 or (min(hw) == 0) != (max(hw) == 0):
+            raise BevbenchError(f"CVT input size must be 0 x 0 (no resize) or both positive, got {hw[0]} x {hw[1]}",
+                                field="model.cvt_image_height")
     else:
         positive_list(model_cfg.unet_decoder_channels, "model.unet_decoder_channels")
         if model_cfg.unet_input_height <= 0 or model_cfg.unet_input_width <= 0:
@@ -89,6 +93,7 @@ def build_model(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int,
         return CrossViewTransformer(
             grid,
             (int(image_size[0]), int(image_size[1])),
+            input_hw=(int(model_cfg.cvt_image_height), int(model_cfg.cvt_image_width)),
             backbone=model_cfg.backbone,
             pretrained_file=model_cfg.pretrained_file,
             taps=tuple(int(t) for t in model_cfg.cvt_taps),

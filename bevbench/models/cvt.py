@@ -2,7 +2,8 @@
 
 Data flow (shapes for B samples, N cameras, images H x W, BEV grid h x w, query grid qh x qw, width D)::
 
-    images [B,N,3,H,W] --backbone (shared, truncated EfficientNet-B4)--> f_s [B*N, C_s, H_s, W_s], s = 1..R
+    images [B,N,3,H,W] (--optional resize to input_hw, fast variant-->) [B,N,3,H',W']
+        --backbone (shared, truncated EfficientNet-B4)--> f_s [B*N, C_s, H_s, W_s], s = 1..R
     BEV query x [B,D,qh,qw] = learned query (+ encoded trajectory raster, trajectory="query")
     for each scale s:  x <- CrossViewAttention_s(x, f_s, K, E);  x <- Bottleneck blocks(x)   (iterative refinement)
     x --decoder (bilinear x2 + conv blocks, residual)--> [B,C,~h,~w] --1x1--> logits [B,3,h,w]
@@ -216,6 +217,8 @@ class CrossViewTransformer(nn.Module):
     """CVT: ``forward(batch) -> logits [B,3,h,w]`` (road, lane, route) on the BEV grid.
 
     Args: ``grid`` the BEV grid of targets/trajectory; ``image_hw`` the (H, W) of the input images (pixels);
+    ``input_hw`` the (H', W') the images are resized to before the backbone ((0, 0): none, the study; the
+    intrinsics stay in input-image pixels, since a feature cell covers the same rays at any image size);
     ``backbone``/``pretrained_file``/``taps`` the shared backbone (tap indices, see backbone.py); ``dim``/``heads``
     attention width; ``query_side`` qh (qw follows the grid's aspect); ``refine_blocks`` ResNet bottlenecks after
     each scale; ``decoder_channels`` one x2 upsampling block each; ``trajectory`` "query" | "camera".
@@ -226,6 +229,7 @@ class CrossViewTransformer(nn.Module):
         grid: BevGrid,
         image_hw: tuple[int, int],
         *,
+        input_hw: tuple[int, int] = (0, 0),
         backbone: str = "efficientnet_b4",
         pretrained_file: str = "",
         taps: tuple[int, ...] = (2, 4),
@@ -233,7 +237,7 @@ class CrossViewTransformer(nn.Module):
         heads: int = 4,
         query_side: int = 24,
         refine_blocks: int = 2,
-        decoder_channels: tuple[int, ...] = (64, 32, 16),
+        decoder_channels: tuple[int, ...] = (128, 128, 64),
         trajectory: str = "query",
         out_channels: int = 3,
     ):
@@ -241,6 +245,7 @@ class CrossViewTransformer(nn.Module):
         if trajectory not in ("query", "camera"):
             raise ValueError(f"trajectory must be 'query' or 'camera', got {trajectory!r}")
         self.grid, self.image_hw, self.trajectory = grid, tuple(image_hw), trajectory
+        self.input_hw = tuple(int(v) for v in input_hw) if min(input_hw) > 0 else None  # None: no resize
         self.backbone = build_backbone(backbone, pretrained_file=pretrained_file, out_indices=taps)
         qh = int(query_side)
         qw = max(1, int(round(qh * grid.width / grid.height)))
@@ -271,11 +276,13 @@ class CrossViewTransformer(nn.Module):
         Returns logits [B,3,h,w].
         """
         images = batch["images"]
-        B, N = images.shape[:2]
-        K = batch["intrinsics"].to(torch.float32)
+        B, N, _, H, W = images.shape
+        K = batch["intrinsics"].to(torch.float32)  # pixels of the H x W images
         E = batch["extrinsics"].to(torch.float32)
         traj = batch["trajectory"].to(images.dtype)  # [B,1,h,w]
         x = images.flatten(0, 1)  # [B*N,3,H,W]
+        if self.input_hw is not None and self.input_hw != (H, W):
+            x = F.interpolate(x, size=self.input_hw, mode="bilinear", align_corners=False, antialias=True)  # [B*N,3,H',W']
         if self.backbone.model.conv_stem.weight.is_contiguous(memory_format=torch.channels_last):
             x = x.contiguous(memory_format=torch.channels_last)
         feats = self.backbone(x)  # list of [B*N,C_s,H_s,W_s]
@@ -290,7 +297,7 @@ class CrossViewTransformer(nn.Module):
         for f, attend, refine in zip(feats, self.cross_views, self.refine):
             f = f.reshape(B, N, *f.shape[1:])  # [B,N,C_s,H_s,W_s]
             tokens = q.flatten(2).transpose(1, 2)  # [B,Q,D]
-            tokens = attend(tokens, self.bev_xy, f, K, E, self.image_hw, pseudo)  # [B,Q,D]
+            tokens = attend(tokens, self.bev_xy, f, K, E, (H, W), pseudo)  # [B,Q,D]
             q = tokens.transpose(1, 2).reshape(B, -1, qh, qw)  # [B,D,qh,qw]
             q = refine(q)  # [B,D,qh,qw]
         y = self.head(self.decoder(q))  # [B,3,qh*2^L,qw*2^L]
