@@ -1,13 +1,24 @@
-"""IoU metrics: dataset-level torchmetrics wrapper, per-frame IoU (NaN for empty-vs-empty), the frame table."""
+"""IoU metrics: dataset-level torchmetrics wrapper, per-frame IoU (NaN for empty-vs-empty), the frame table, the
+threshold-grid IoU curve and the IoU-maximising threshold selection."""
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 import torch
 from torchmetrics.functional.classification import multilabel_jaccard_index
 
-from bevbench.training.metrics import FRAME_COLUMNS, BevIoU, FrameIoUTable, per_frame_iou, summarise_frames
+from bevbench.training.metrics import (
+    FRAME_COLUMNS,
+    BevIoU,
+    FrameIoUTable,
+    ThresholdGridIoU,
+    curve_frame,
+    per_frame_iou,
+    select_thresholds,
+    summarise_frames,
+)
 
 
 def _pair(seed=0, shape=(4, 3, 12, 12)):
@@ -64,3 +75,56 @@ def test_frame_table_and_summary():
     assert math.isclose(s["frame_mean_iou_road"], 0.6, rel_tol=1e-6)
     assert math.isclose(s["frame_mean_iou_lane"], 0.2, rel_tol=1e-6)  # NaN frame skipped
     assert s["by_segment"]["turn"]["frames"] == 1
+
+
+GRID = [round(0.05 * i, 2) for i in range(1, 20)]
+
+
+def test_threshold_grid_iou_matches_torchmetrics_at_every_threshold():
+    probs, target = _pair(2, shape=(6, 3, 10, 10))
+    metric = ThresholdGridIoU(GRID)
+    metric.update(probs[:4], target[:4])
+    metric.update(probs[4:], target[4:])
+    curve = metric.compute()
+    assert curve.shape == (len(GRID), 3)
+    for k, t in enumerate(GRID):  # same convention (prob > t) and pooling as the fixed-threshold headline
+        ref = multilabel_jaccard_index(probs, target.long(), num_labels=3, average=None, threshold=t)
+        assert torch.allclose(curve[k].float(), ref, atol=1e-6), t
+    metric.reset()
+    assert metric.intersection.sum() == 0 and metric.union.sum() == 0
+
+
+def test_select_thresholds_picks_the_iou_maximising_grid_value():
+    # road: positives at 0.62, negatives at 0.58 -> only t = 0.60 separates them (IoU 1)
+    # lane: positives at 0.22, negatives at 0.18 -> only t = 0.20; route: no pixels at all -> fallback
+    probs = torch.zeros(2, 3, 4, 4)
+    target = torch.zeros(2, 3, 4, 4)
+    target[:, 0, :2] = 1
+    probs[:, 0] = torch.where(target[:, 0] > 0, 0.62, 0.58)
+    target[:, 1, :, :1] = 1
+    probs[:, 1] = torch.where(target[:, 1] > 0, 0.22, 0.18)
+    probs[:, 2] = 0.01  # below every threshold, and no route pixels: IoU undefined everywhere
+    metric = ThresholdGridIoU(GRID)
+    metric.update(probs, target)
+    curve = metric.compute()
+    assert float(curve[GRID.index(0.6), 0]) == 1.0 and float(curve[GRID.index(0.55), 0]) < 1.0
+    assert torch.isnan(curve[:, 2]).all()
+    assert select_thresholds(curve, GRID, fallback=0.5) == [0.6, 0.2, 0.5]
+    # random case against brute force; ties go to the lowest threshold
+    probs, target = _pair(5, shape=(3, 3, 16, 16))
+    metric.reset()
+    metric.update(probs, target)
+    chosen = select_thresholds(metric.compute(), GRID)
+    for c in range(3):
+        ious = [float(((probs[:, c] > t) & (target[:, c] > 0)).sum() / ((probs[:, c] > t) | (target[:, c] > 0)).sum()) for t in GRID]
+        assert chosen[c] == GRID[int(np.argmax(ious))]
+    flat = np.full((len(GRID), 3), 0.3)
+    assert select_thresholds(flat, GRID) == [0.05, 0.05, 0.05]
+
+
+def test_curve_frame_and_bad_grid():
+    df = curve_frame(np.zeros((len(GRID), 3)), GRID)
+    assert list(df.columns) == ["threshold", "road", "lane", "route"] and df["threshold"].tolist() == GRID
+    for bad in ([], [0.5, 0.4], [0.0, 0.5], [0.5, 1.0]):
+        with pytest.raises(ValueError, match="threshold grid"):
+            ThresholdGridIoU(bad)

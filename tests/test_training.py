@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -154,10 +155,86 @@ def test_evaluate_writes_per_frame_parquet_and_summary(trained, data_dir):
     assert run.data.metrics["test/iou_road"] == pytest.approx(out["metrics"]["test/iou_road"])
     assert "test/loss" in run.data.metrics
     arts = {a.path for a in client.list_artifacts(res["run_id"], "eval/test")}
-    assert arts == {"eval/test/per_frame.parquet", "eval/test/summary.json"}
+    assert arts == {"eval/test/per_frame.parquet", "eval/test/summary.json", "eval/test/iou_vs_threshold.csv"}
+    # validation-selected thresholds: params, metrics at them, the IoU-vs-threshold table
+    params = run.data.params
+    grid = cfg.train.threshold_grid
+    for name in ("road", "lane", "route"):
+        assert float(params[f"eval.threshold_{name}"]) in grid
+        assert f"test/iou_{name}_valthr" in run.data.metrics
+    curve = pd.read_csv(out["curve_csv"])
+    assert list(curve.columns) == ["threshold", "road", "lane", "route"] and curve["threshold"].tolist() == grid
+    at_half = curve[curve["threshold"] == 0.5]
+    for name in ("road", "lane", "route"):  # the grid at 0.5 is the fixed-threshold headline
+        assert float(at_half[name].iloc[0]) == pytest.approx(out["metrics"][f"test/iou_{name}"], abs=1e-6)
+        row = curve[curve["threshold"] == float(params[f"eval.threshold_{name}"])]
+        assert out["metrics"][f"test/iou_{name}_valthr"] == pytest.approx(float(row[name].iloc[0]))
+    assert {a.path for a in client.list_artifacts(res["run_id"], "eval")} >= {"eval/threshold_selection.json"}
     # explicit route list + split name
     out2 = run_mod.evaluate(res["run_id"], data_dir, "Town01:00", tracking_uri=res["tracking_uri"], split_name="Town01")
     assert out2["frames"] == FRAMES and "Town01/iou_route" in client.get_run(res["run_id"]).data.metrics
+
+
+def _retarget(src: Path, dst: Path, town: str) -> Path:
+    """A copy of dataset ``src`` whose ``town`` frames have every BEV target pixel set (other towns unchanged)."""
+    import shutil
+
+    from bevbench.data import format as fmt
+
+    shutil.copytree(src, dst)
+    for t, rid in fmt.list_routes(dst):
+        if t == town:
+            rdir = fmt.route_dir(dst, t, rid)
+            for k in range(FRAMES):
+                path = fmt.bev_path(rdir, k)
+                fmt.atomic_write_bytes(path, fmt.encode_bev(np.ones_like(fmt.read_bev(path))))
+    return dst
+
+
+def test_thresholds_selected_once_on_val_only(data_dir, workdir, tmp_path, monkeypatch):
+    """Selection uses the validation routes even when the test town is evaluated first, ignores the test data,
+    and is read back (never re-selected) by later evaluations."""
+    from bevbench.training import metrics as metrics_mod
+
+    import shutil
+
+    cfg = _cfg(workdir, **{"train.log_images": False})
+    a, b, c = (run_mod.train(cfg, data_dir, run_name=f"thr-{n}") for n in "abc")
+    for other_run in (b, c):  # the same weights in three runs, by construction
+        shutil.copyfile(a["best_checkpoint"], other_run["best_checkpoint"])
+    other = _retarget(data_dir, tmp_path / "other", "Town02")  # same Town01, different Town02 targets
+    passes = []
+    real_pass = run_mod._test_pass
+    monkeypatch.setattr(run_mod, "_test_pass", lambda m, c, d, spec, split, *x, **k: passes.append((spec, split)) or real_pass(m, c, d, spec, split, *x, **k))
+    uri = a["tracking_uri"]
+    ea = run_mod.evaluate(a["run_id"], data_dir, "Town02", tracking_uri=uri, split_name="Town02")
+    assert passes == [("Town01:00", "val"), ("Town02:00,01", "Town02")]  # val first, though Town02 was asked for
+    eb = run_mod.evaluate(b["run_id"], other, "Town02", tracking_uri=uri, split_name="Town02")
+    curve_a, curve_b = pd.read_csv(ea["curve_csv"]), pd.read_csv(eb["curve_csv"])
+    assert not curve_a.equals(curve_b)  # the test data differ ...
+    assert ea["thresholds"] == eb["thresholds"]  # ... the thresholds do not
+    best_b = metrics_mod.select_thresholds(curve_b[["road", "lane", "route"]].to_numpy(), cfg.train.threshold_grid)
+    assert best_b != list(eb["thresholds"].values())  # selecting on that test data would have picked others
+    client = tracking.client(uri)
+    params = client.get_run(a["run_id"]).data.params
+    assert {c: float(params[f"eval.threshold_{c}"]) for c in ("road", "lane", "route")} == ea["thresholds"]
+
+    # the validation split itself: one pass, and its own curve's argmax is the selection
+    passes.clear()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(metrics_mod, "select_thresholds", lambda *x, **k: pytest.fail("re-selected thresholds"))
+        ev = run_mod.evaluate(a["run_id"], data_dir, "Town01:00", tracking_uri=uri, split_name="Town01")
+    assert passes == [("Town01:00", "Town01")]
+    curve_v = pd.read_csv(ev["curve_csv"])
+    assert metrics_mod.select_thresholds(curve_v[["road", "lane", "route"]].to_numpy(), cfg.train.threshold_grid) == list(ea["thresholds"].values())
+    # a run first evaluated on its validation routes selects in that same pass
+    passes.clear()
+    ec = run_mod.evaluate(c["run_id"], data_dir, "Town01:00", tracking_uri=uri, split_name="Town01")
+    assert passes == [("Town01:00", "Town01")] and ec["thresholds"] == ea["thresholds"]
+    for name in ("road", "lane", "route"):
+        row = curve_v[curve_v["threshold"] == ea["thresholds"][name]]
+        assert ev["metrics"][f"Town01/iou_{name}_valthr"] == pytest.approx(float(row[name].iloc[0]))
+        assert ev["metrics"][f"Town01/iou_{name}_valthr"] >= ev["metrics"][f"Town01/iou_{name}"] - 1e-9  # best on val
 
 
 def test_evaluate_errors(trained, data_dir):

@@ -44,10 +44,18 @@ def test_smoke_train_and_evaluate_cvt_cli_and_unet_library(smoke_data, tmp_path,
     assert tuple(df.columns) == FRAME_COLUMNS and len(df) == resolve("smoke").generate.frames_test
     assert set(df["town"]) == {"Town02"}
     client = tracking.client(tracking.default_tracking_uri())
-    metrics = client.get_run(run_id).data.metrics
+    run = client.get_run(run_id)
+    metrics, params = run.data.metrics, run.data.params
+    grid = resolve("smoke").train.threshold_grid
     for name in ("road", "lane", "route"):
         assert 0.0 <= metrics[f"test/iou_{name}"] <= 1.0
         assert f"val/iou_{name}" in metrics and f"train/iou_{name}" in metrics
+        assert f"test/iou_{name}_valthr" in metrics and float(params[f"eval.threshold_{name}"]) in grid
+    curve = pd.read_csv(run_dir / "eval" / "test" / "iou_vs_threshold.csv")
+    assert list(curve.columns) == ["threshold", "road", "lane", "route"] and len(curve) == len(grid)
+    arts = {a.path for a in client.list_artifacts(run_id, "eval/test")}
+    assert "eval/test/iou_vs_threshold.csv" in arts
+    assert "eval/threshold_selection.json" in {a.path for a in client.list_artifacts(run_id, "eval")}
 
     # library: UNet, 3 cameras, focal, as a child of a parent run
     from bevbench.training.run import evaluate, train
@@ -60,7 +68,8 @@ def test_smoke_train_and_evaluate_cvt_cli_and_unet_library(smoke_data, tmp_path,
     assert run.data.tags["mlflow.parentRunId"] == parent and run.data.tags["cameras"] == "3"
     out = evaluate(res["run_id"], smoke_data, "Town02:00-01")
     assert out["frames"] == len(df)
-    assert set(out["metrics"]) >= {"test/iou_road", "test/iou_lane", "test/iou_route", "test/loss"}
+    assert set(out["metrics"]) >= {"test/iou_road", "test/iou_lane", "test/iou_route", "test/loss",
+                                   "test/iou_road_valthr", "test/iou_lane_valthr", "test/iou_route_valthr"}
     print(f"smoke e2e (2 trainings + 2 evaluations): {time.perf_counter() - t0:.0f} s")  # target < 120 s on an idle CPU
 
 

@@ -9,8 +9,9 @@ def register(subparsers) -> None:
         "evaluate",
         help="evaluate a training run on a town / routes (per-frame IoU parquet + summary to the run)",
         description="Load a run's best checkpoint and logged config, evaluate on every route of --town (or on "
-        "--routes), and write dataset-level IoU metrics ({split}/iou_road ...), eval/<split>/per_frame.parquet and "
-        "eval/<split>/summary.json to that MLflow run.",
+        "--routes), and write dataset-level IoU metrics ({split}/iou_road ... at train.threshold, and "
+        "{split}/iou_road_valthr ... at the per-channel thresholds selected once per run on its validation routes), "
+        "eval/<split>/per_frame.parquet, summary.json and iou_vs_threshold.csv to that MLflow run.",
     )
     p.add_argument("--run", required=True, help="MLflow run id of a `bevbench train` run")
     where = p.add_mutually_exclusive_group(required=True)
@@ -35,8 +36,11 @@ def run(args) -> int:
     table.add_column("channel")
     table.add_column("IoU (dataset)", justify="right")
     table.add_column("IoU (mean of frames)", justify="right")
+    table.add_column("val threshold", justify="right")
+    table.add_column("IoU at it (dataset)", justify="right")
     for name in ("road", "lane", "route"):
-        table.add_row(name, f"{res['metrics'][f'{split}/iou_{name}']:.4f}", f"{res['summary'][f'frame_mean_iou_{name}']:.4f}")
+        table.add_row(name, f"{res['metrics'][f'{split}/iou_{name}']:.4f}", f"{res['summary'][f'frame_mean_iou_{name}']:.4f}",
+                      f"{res['thresholds'][name]:.2f}", f"{res['metrics'][f'{split}/iou_{name}_valthr']:.4f}")
     console = Console()
     console.print(table)
     console.print(f"loss {res['metrics'].get(f'{split}/loss', float('nan')):.4f}   per-frame: {res['parquet']}")

@@ -6,6 +6,9 @@
 * Per frame: :func:`per_frame_iou` divides each frame's own intersection by its own union. A frame whose
   channel is empty in both target and prediction (union 0) has an **undefined IoU: NaN**, so that averages over
   frames (``nanmean``) and the per-frame distributions skip it instead of counting a trivial 1 (or 0).
+* Threshold grid: :class:`ThresholdGridIoU` (a torchmetrics ``Metric`` with explicit sum-reduced state:
+  intersections and unions ``[T, 3]`` at each of T thresholds) gives the dataset-level IoU curve per channel;
+  :func:`select_thresholds` picks each channel's IoU-maximising grid threshold (on the validation split only).
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ import numpy as np
 import pandas as pd
 import torch
 from torch import nn
+from torchmetrics import Metric
 from torchmetrics.classification import MultilabelJaccardIndex
 
 from bevbench.data.format import CHANNELS
@@ -41,6 +45,62 @@ class BevIoU(nn.Module):
 
     def reset(self) -> None:
         self.jaccard.reset()
+
+
+class ThresholdGridIoU(Metric):
+    """Dataset-level IoU per channel at every threshold of a fixed grid (``prob > t``, as torchmetrics' Jaccard).
+
+    State: ``intersection`` and ``union`` ``[T, C]`` (int64 pixel counts, summed over batches and, under DDP, over
+    processes); ``compute()`` -> IoU ``[T, C]`` float64, NaN where a channel's union is 0 at that threshold.
+    """
+
+    full_state_update = False
+
+    def __init__(self, thresholds: Iterable[float], num_channels: int = len(CHANNELS)):
+        super().__init__()
+        grid = [float(t) for t in thresholds]
+        if not grid or any(not 0.0 < t < 1.0 for t in grid) or any(b <= a for a, b in zip(grid, grid[1:])):
+            raise ValueError(f"threshold grid must be increasing values in (0, 1), got {grid}")
+        self.thresholds = grid
+        shape = (len(grid), int(num_channels))
+        self.add_state("intersection", torch.zeros(shape, dtype=torch.int64), dist_reduce_fx="sum")
+        self.add_state("union", torch.zeros(shape, dtype=torch.int64), dist_reduce_fx="sum")
+
+    def update(self, probs: torch.Tensor, target: torch.Tensor) -> None:
+        """probs ``[B,C,h,w]`` in [0,1], target ``[B,C,h,w]`` {0,1}."""
+        probs = probs.detach()
+        tgt = target.detach() > 0.5  # [B,C,h,w] bool
+        for k, t in enumerate(self.thresholds):
+            pred = probs > t  # [B,C,h,w] bool
+            self.intersection[k] += (pred & tgt).sum(dim=(0, 2, 3))  # [C]
+            self.union[k] += (pred | tgt).sum(dim=(0, 2, 3))  # [C]
+
+    def compute(self) -> torch.Tensor:
+        """IoU ``[T, C]`` (float64; NaN where the union is 0)."""
+        return self.intersection.double() / self.union.double()  # [T,C]; 0/0 -> NaN
+
+
+def select_thresholds(curve: torch.Tensor | np.ndarray, grid: Iterable[float], fallback: float = 0.5) -> list[float]:
+    """Per channel, the grid threshold of highest IoU in ``curve [T, C]`` (the lowest one on ties); a channel
+    whose IoU is NaN at every threshold (no positives and no predictions) keeps ``fallback``."""
+    values = np.asarray(curve, dtype=np.float64)  # [T,C]
+    grid = [float(t) for t in grid]
+    if values.ndim != 2 or values.shape[0] != len(grid):
+        raise ValueError(f"curve of shape {values.shape} does not match a grid of {len(grid)} thresholds")
+    out = []
+    for c in range(values.shape[1]):
+        col = values[:, c]
+        out.append(fallback if np.isnan(col).all() else grid[int(np.nanargmax(col))])
+    return out
+
+
+def curve_frame(curve: torch.Tensor | np.ndarray, grid: Iterable[float]) -> pd.DataFrame:
+    """The IoU-vs-threshold table: columns ``threshold`` then one per channel (road, lane, route), one row per
+    grid threshold."""
+    values = np.asarray(curve, dtype=np.float64)  # [T,C]
+    df = pd.DataFrame(values, columns=list(CHANNELS[: values.shape[1]]))
+    df.insert(0, "threshold", [float(t) for t in grid])
+    return df
 
 
 def per_frame_iou(probs: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:

@@ -2,7 +2,8 @@
 
 The network maps the batch dict (DESIGN.md) to logits ``[B,3,h,w]`` (road, lane, route). The module adds the
 loss (``train.loss``: focal | l1, per-channel weights), dataset-level IoU per channel and split
-(``{split}/iou_road`` ...), per-frame IoU on test/evaluation, and the official CVT optimisation: AdamW with a
+(``{split}/iou_road`` ...), per-frame IoU and the IoU-vs-threshold curve (``train.threshold_grid``) on
+test/evaluation, and the official CVT optimisation: AdamW with a
 OneCycle schedule stepped every iteration (gradient clipping is the Trainer's ``gradient_clip_val``).
 
 The only hyper-parameter saved in checkpoints is ``config`` (the plain nested dict of :class:`Config`), so a
@@ -21,7 +22,7 @@ from bevbench.config import CAMERA_LAYOUTS, Config
 from bevbench.data.format import CHANNELS
 from bevbench.errors import BevbenchError
 from bevbench.training.losses import build_loss
-from bevbench.training.metrics import BevIoU, FrameIoUTable, per_frame_iou
+from bevbench.training.metrics import BevIoU, FrameIoUTable, ThresholdGridIoU, per_frame_iou
 
 SPLITS = ("train", "val", "test")
 
@@ -64,6 +65,12 @@ class BevModule(L.LightningModule):
         self.eval_split = "test"
         #: Per-frame IoU rows of the last test run (FRAME_COLUMNS).
         self.frame_table = FrameIoUTable()
+        try:
+            self.grid_iou = ThresholdGridIoU(self.cfg.train.threshold_grid)
+        except ValueError as exc:
+            raise BevbenchError(str(exc), field="train.threshold_grid") from exc
+        #: Dataset-level IoU ``[T, 3]`` at each ``train.threshold_grid`` value of the last test run (CPU float64).
+        self.threshold_curve = None
 
     # ------------------------------------------------------------------------------------------- forward
     def forward(self, batch: dict[str, Any]) -> torch.Tensor:
@@ -93,6 +100,7 @@ class BevModule(L.LightningModule):
     def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         _, probs = self._step(batch, "test", self.eval_split)
         self.frame_table.add(batch, per_frame_iou(probs, batch["bev"], self.threshold))
+        self.grid_iou.update(probs, batch["bev"])
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         """Probabilities ``[B,3,h,w]``."""
@@ -116,9 +124,13 @@ class BevModule(L.LightningModule):
     def on_test_epoch_start(self) -> None:
         self.frame_table = FrameIoUTable()
         self.iou["test_iou"].reset()
+        self.grid_iou.reset()
+        self.threshold_curve = None
 
     def on_test_epoch_end(self) -> None:
         self._log_iou("test", self.eval_split)
+        self.threshold_curve = self.grid_iou.compute().cpu()  # [T,3]
+        self.grid_iou.reset()
 
     # ------------------------------------------------------------------------------------------- optimisation
     def configure_optimizers(self):

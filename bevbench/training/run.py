@@ -5,7 +5,8 @@ A training run has a deterministic folder ``<train.runs_dir>/<run name>/`` holdi
     run.json     run id, tracking URI, experiment, run name (written as soon as the MLflow run exists)
     config.json  the full resolved config
     best.ckpt    lowest val/loss so far          last.ckpt    end of the latest epoch
-    eval/<split>/per_frame.parquet, summary.json   of each evaluate()
+    eval/<split>/per_frame.parquet, summary.json, iou_vs_threshold.csv   of each evaluate()
+    eval/threshold_selection.json   the per-channel thresholds selected on the validation routes (once)
 
 ``resume=True`` continues from ``last.ckpt`` under the same MLflow run id (from ``run.json``).
 """
@@ -19,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bevbench.config import CAMERA_LAYOUTS, Config
+from bevbench.config import CAMERA_LAYOUTS, Config, parse_route_list
 from bevbench.data import format as fmt
 from bevbench.errors import BevbenchError, unknown_name
 
@@ -28,6 +29,12 @@ log = logging.getLogger(__name__)
 RUN_FILE = "run.json"
 #: Evaluation outputs, locally ``<run dir>/eval/<split>/`` and as the run's artifacts ``eval/<split>/``.
 PER_FRAME_FILE, SUMMARY_FILE = "per_frame.parquet", "summary.json"
+#: Per split: dataset-level IoU at each ``train.threshold_grid`` value (columns threshold, road, lane, route).
+CURVE_FILE = "iou_vs_threshold.csv"
+#: Once per run, ``eval/threshold_selection.json``: the thresholds selected on the validation routes, and why.
+SELECTION_FILE = "threshold_selection.json"
+#: Params of the validation-selected thresholds, in channel order.
+THRESHOLD_PARAMS = tuple(f"eval.threshold_{c}" for c in fmt.CHANNELS)
 BEST, LAST = "best.ckpt", "last.ckpt"
 #: Config keys that may differ between a run and its resume (hardware and tracking only).
 RESUME_FREE_KEYS = ("train.accelerator", "train.devices", "train.num_nodes", "train.strategy", "train.tracking_uri", "loader.workers")
@@ -269,19 +276,26 @@ def evaluate(
 
     Loads the run's logged ``config.json`` and ``best.ckpt`` (from the run folder when present, else the
     ``checkpoints/`` artifact; ``torch.load(weights_only=True)``), runs the test loop, and writes to the run:
-    metrics ``{split}/iou_road|iou_lane|iou_route|loss`` (dataset level), the per-frame IoU table
-    ``eval/<split>/per_frame.parquet`` (FRAME_COLUMNS; NaN = empty-vs-empty) and ``eval/<split>/summary.json``.
+    metrics ``{split}/iou_road|iou_lane|iou_route|loss`` (dataset level at ``train.threshold``), the per-frame IoU
+    table ``eval/<split>/per_frame.parquet`` (FRAME_COLUMNS; NaN = empty-vs-empty) and ``eval/<split>/summary.json``.
+
+    Validation-selected thresholds: the dataset-level IoU at every ``train.threshold_grid`` value is written as
+    ``eval/<split>/iou_vs_threshold.csv`` (``threshold,road,lane,route``) and the metrics
+    ``{split}/iou_<channel>_valthr`` are the IoU at each channel's threshold selected on the run's validation
+    routes (``loader.val``) only. The selection is made once per run, the first time the run is evaluated on any
+    split (with an extra pass over the validation routes unless the split is them), logged as params
+    ``eval.threshold_road|lane|route`` plus ``eval/threshold_selection.json``, and read back from those params by
+    every later evaluation, so re-evaluating never re-selects.
 
     Args:
         split_name: metric prefix and file suffix; default ``"test"``.
 
     Returns:
-        ``{"run_id", "split", "routes", "frames", "metrics": {...}, "summary": {...}, "parquet", "summary_path"}``.
+        ``{"run_id", "split", "routes", "frames", "metrics": {...}, "summary": {...}, "parquet", "summary_path",
+        "thresholds": {channel: selected threshold}, "curve_csv"}``.
     """
-    import lightning as L
-
-    from bevbench.data.datamodule import BevDataModule
     from bevbench.training import tracking
+    from bevbench.training.metrics import curve_frame
     from bevbench.training.module import load_checkpoint
 
     split = (split_name or "test").strip()
@@ -302,9 +316,67 @@ def evaluate(
         if not best.is_file():
             best = tracking.download_artifact(mlflow_client, run_id, f"checkpoints/{BEST}", tmp)
         module = load_checkpoint(best)
+    grid = [float(v) for v in cfg.train.threshold_grid]
+    thresholds = _logged_thresholds(run)  # selected by an earlier evaluation of this run: never re-selected
+    is_val = set(parse_route_list(spec)) == set(parse_route_list(cfg.loader.val))
+    if thresholds is None and not is_val:  # select on the validation routes first, whatever split comes first
+        _test_pass(module, cfg, data_dir, cfg.loader.val, "val", run_dir, field="loader.val (threshold selection)")
+        thresholds = _select_and_log(mlflow_client, run_id, cfg, module.threshold_curve, run_dir)
+    metrics = _test_pass(module, cfg, data_dir, spec, split, run_dir)
+    curve = module.threshold_curve.numpy()  # [T,3] dataset-level IoU at each grid threshold
+    if thresholds is None:  # this split is the validation routes: select on this very pass
+        thresholds = _select_and_log(mlflow_client, run_id, cfg, curve, run_dir)
+    for c, (name, thr) in enumerate(zip(fmt.CHANNELS, thresholds)):
+        metrics[f"{split}/iou_{name}_valthr"] = float(curve[_grid_index(grid, thr), c])
+    df = module.frame_table.frame()
+    from bevbench.training.metrics import summarise_frames
+
+    selected = dict(zip(fmt.CHANNELS, thresholds))
+    summary = {"run_id": run_id, "split": split, "routes": spec, "checkpoint": str(best), "metrics": metrics,
+               "thresholds_valthr": selected, "threshold_routes": cfg.loader.val, **summarise_frames(df)}
+
+    out_dir = run_dir / "eval" / split
+    out_dir.mkdir(parents=True, exist_ok=True)
+    parquet = out_dir / PER_FRAME_FILE
+    tmp_parquet = out_dir / f".{PER_FRAME_FILE}.tmp"
+    df.to_parquet(tmp_parquet, index=False)
+    tmp_parquet.replace(parquet)
+    summary_path = out_dir / SUMMARY_FILE
+    fmt.atomic_write_json(summary_path, summary)
+    curve_csv = out_dir / CURVE_FILE
+    fmt.atomic_write_text(curve_csv, curve_frame(curve, grid).to_csv(index=False))
+
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    mlflow_client.log_batch(run_id, metrics=[Metric(k, v, now, 0) for k, v in metrics.items()])
+    for path in (parquet, summary_path, curve_csv):
+        mlflow_client.log_artifact(run_id, str(path), f"eval/{split}")
+    mlflow_client.set_tag(run_id, f"eval.{split}.routes", spec)
+    return {
+        "run_id": run_id,
+        "split": split,
+        "routes": spec,
+        "frames": int(len(df)),
+        "metrics": metrics,
+        "summary": summary,
+        "parquet": str(parquet),
+        "summary_path": str(summary_path),
+        "thresholds": selected,
+        "curve_csv": str(curve_csv),
+    }
+
+
+def _test_pass(module, cfg: Config, data_dir: Path, spec: str, split: str, run_dir: Path, field: str = "routes") -> dict[str, float]:
+    """One test loop of ``module`` over the routes ``spec`` with metric prefix ``split``: the ``{split}/...``
+    metrics; ``module.frame_table`` and ``module.threshold_curve`` hold the per-frame rows and the IoU curve."""
+    import lightning as L
+
+    from bevbench.data.datamodule import BevDataModule
+
     module.eval_split = split
     _seed(cfg)
-    loader = BevDataModule(cfg, data_dir).dataloader_for(spec, train=False, field="routes")
+    loader = BevDataModule(cfg, data_dir).dataloader_for(spec, train=False, field=field)
     t = cfg.train
     trainer = L.Trainer(
         accelerator=t.accelerator,
@@ -318,38 +390,42 @@ def evaluate(
         callbacks=[_progress_bar()],
     )
     trainer.test(module, dataloaders=loader, verbose=False)
-    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith(f"{split}/")}
-    df = module.frame_table.frame()
-    from bevbench.training.metrics import summarise_frames
+    return {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith(f"{split}/")}
 
-    summary = {"run_id": run_id, "split": split, "routes": spec, "checkpoint": str(best), "metrics": metrics, **summarise_frames(df)}
 
-    out_dir = run_dir / "eval" / split
-    out_dir.mkdir(parents=True, exist_ok=True)
-    parquet = out_dir / PER_FRAME_FILE
-    tmp_parquet = out_dir / f".{PER_FRAME_FILE}.tmp"
-    df.to_parquet(tmp_parquet, index=False)
-    tmp_parquet.replace(parquet)
-    summary_path = out_dir / SUMMARY_FILE
-    fmt.atomic_write_json(summary_path, summary)
+def _logged_thresholds(run) -> list[float] | None:
+    """The run's validation-selected thresholds (params ``eval.threshold_<channel>``), or None if not selected yet."""
+    params = run.data.params
+    if not all(k in params for k in THRESHOLD_PARAMS):
+        return None
+    return [float(params[k]) for k in THRESHOLD_PARAMS]
 
-    from mlflow.entities import Metric
 
-    now = int(time.time() * 1000)
-    mlflow_client.log_batch(run_id, metrics=[Metric(k, v, now, 0) for k, v in metrics.items()])
-    mlflow_client.log_artifact(run_id, str(parquet), f"eval/{split}")
-    mlflow_client.log_artifact(run_id, str(summary_path), f"eval/{split}")
-    mlflow_client.set_tag(run_id, f"eval.{split}.routes", spec)
-    return {
-        "run_id": run_id,
-        "split": split,
-        "routes": spec,
-        "frames": int(len(df)),
-        "metrics": metrics,
-        "summary": summary,
-        "parquet": str(parquet),
-        "summary_path": str(summary_path),
-    }
+def _grid_index(grid: list[float], value: float) -> int:
+    """Index of ``value`` in the threshold grid (it was selected from it)."""
+    i = min(range(len(grid)), key=lambda k: abs(grid[k] - value))
+    if abs(grid[i] - value) > 1e-9:
+        raise BevbenchError(f"logged threshold {value} is not on train.threshold_grid {grid}", field="eval.threshold")
+    return i
+
+
+def _select_and_log(mlflow_client, run_id: str, cfg: Config, val_curve, run_dir: Path) -> list[float]:
+    """Select each channel's threshold on the validation IoU curve ``[T,3]``; log params and the selection file."""
+    from mlflow.entities import Param
+
+    from bevbench.training.metrics import curve_frame, select_thresholds
+
+    grid = [float(v) for v in cfg.train.threshold_grid]
+    thresholds = select_thresholds(val_curve, grid, fallback=float(cfg.train.threshold))
+    mlflow_client.log_batch(run_id, params=[Param(k, repr(v)) for k, v in zip(THRESHOLD_PARAMS, thresholds)])
+    table = curve_frame(val_curve, grid)
+    record = {"routes": cfg.loader.val, "grid": grid, "thresholds": dict(zip(fmt.CHANNELS, thresholds)),
+              "iou_vs_threshold": {c: [None if v != v else float(v) for v in table[c]] for c in fmt.CHANNELS}}
+    path = run_dir / "eval" / SELECTION_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fmt.atomic_write_json(path, record)
+    mlflow_client.log_artifact(run_id, str(path), "eval")
+    return thresholds
 
 
 def _progress_bar():
