@@ -3,13 +3,18 @@
     python benchmarks/models.py --preset paper --out reports/benchmarks/models.json [--threads N]
         [--iters 10] [--rounds 5] [--train-batch B] [--train-steps 3] [--only cvt-4cam]
 
-Top-level keys ``cvt-3cam``, ``cvt-4cam``, ``unet-4cam``, each with ``params``, ``gflops`` (forward, batch 1,
+Both model variants (``model.variant``, docs/models.md) on the preset's camera images (paper: 256 x 144):
+``cvt-3cam``, ``cvt-4cam``, ``unet-4cam`` are the ``study`` variant, ``cvt-3cam-fast``, ``cvt-4cam-fast`` the
+``fast`` one (it changes only the CVT, so the UNet is measured once), and ``cvt-4cam-study+resize``,
+``+taps``, ``+decoder`` each add one of the fast variant's choices to the study CVT (what each costs and
+saves). Every entry has ``variant``, ``overrides``, ``params``, ``gflops`` (forward, batch 1,
 torch.utils.flop_counter.FlopCounterMode, 1 multiply-add = 2 FLOPs; CPU flash-attention counted with torch's
 SDPA formula), ``infer_fps_b1`` (eval + ``inference_mode`` + channels_last, 5 warm-up passes, then
 ``--rounds`` rounds of ``--iters`` passes at batch 1; the best round's frames/s, because the box is shared;
 ``infer_fps_b1_overall`` and ``infer_fps_b1_rounds`` give all rounds), ``infer_ms_b1_median``,
-``infer_cpu_ms_b1``, ``train_samples_per_s`` (AdamW + focal loss fwd+bwd+step at ``train_batch``, 1 warm-up
-step then ``--train-steps`` timed) and the sizes used. Top level ``meta``: torch version and thread count, CPU
+``infer_cpu_ms_b1``, ``train_samples_per_s`` and ``train_cpu_s_per_step`` (AdamW + focal loss fwd+bwd+step at
+``train_batch``, 1 warm-up step then ``--train-steps`` timed; process CPU seconds beside the wall clock) and the
+sizes used. Top level ``meta``: torch version and thread count, CPU
 count, 1-minute load average before/after (the box is shared: a high load means the figures are
 pessimistic), preset, image and BEV sizes. Inputs are synthetic (random images, the preset's rig
 calibration); no dataset is needed.
@@ -17,7 +22,6 @@ calibration); no dataset is needed.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import platform
 import statistics
@@ -27,7 +31,33 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-VARIANTS = {"cvt-3cam": ("cvt", 3), "cvt-4cam": ("cvt", 4), "unet-4cam": ("unet", 4)}
+#: The fast variant's choices, each measured alone on top of the study CVT (keys of MODEL_VARIANTS["fast"]).
+CHOICES = {
+    "resize": ("model.cvt_image_height", "model.cvt_image_width"),
+    "taps": ("model.cvt_taps",),
+    "decoder": ("model.decoder_channels",),
+}
+
+
+def entries() -> dict[str, tuple[str, int, dict]]:
+    """Benchmark entry -> (model name, cameras, dotted overrides incl. ``model.variant``)."""
+    from bevbench.config import MODEL_VARIANTS
+
+    fast = MODEL_VARIANTS["fast"]
+    assert sorted(k for keys in CHOICES.values() for k in keys) == sorted(fast), "CHOICES must cover the fast variant"
+    out = {
+        "cvt-3cam": ("cvt", 3, {"model.variant": "study"}),
+        "cvt-4cam": ("cvt", 4, {"model.variant": "study"}),
+        "unet-4cam": ("unet", 4, {"model.variant": "study"}),
+        "cvt-3cam-fast": ("cvt", 3, {"model.variant": "fast"}),
+        "cvt-4cam-fast": ("cvt", 4, {"model.variant": "fast"}),
+    }
+    for choice, keys in CHOICES.items():
+        out[f"cvt-4cam-study+{choice}"] = ("cvt", 4, {"model.variant": "study", **{k: fast[k] for k in keys}})
+    return out
+
+
+VARIANTS = entries()
 
 
 def synthetic_batch(cfg, n_cameras: int, batch: int):
@@ -69,6 +99,43 @@ def count_gflops(model, batch) -> float:
     return counter.get_total_flops() / 1e9
 
 
+def _sync(batch) -> None:
+    """Wait for the device's queued kernels (CUDA runs asynchronously; a timer must not stop before them)."""
+    import torch
+
+    if batch["images"].is_cuda:
+        torch.cuda.synchronize(batch["images"].device)
+
+
+def _to(batch: dict, device: str) -> dict:
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+class _PlainProgress:
+    """Stand-in for rich's Progress where rich is not installed (a bare GPU box: torch, lightning, timm only)."""
+
+    def __init__(self):
+        self.console = self
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, *a, **k):
+        return 0
+
+    def update(self, *a, **k):
+        pass
+
+    def advance(self, *a, **k):
+        pass
+
+    def print(self, *a, **k):
+        print(*a, flush=True)
+
+
 def time_inference(model, batch, iters: int, rounds: int, warmup: int = 5) -> dict:
     """Batch-size-of-``batch`` inference timing (eval + inference_mode): ``rounds`` rounds of ``iters`` passes.
 
@@ -82,12 +149,14 @@ def time_inference(model, batch, iters: int, rounds: int, warmup: int = 5) -> di
     with torch.inference_mode():
         for _ in range(warmup):
             model(batch)
+        _sync(batch)
         cpu0, wall0 = time.process_time(), time.perf_counter()
         for _ in range(rounds):
             r0 = time.perf_counter()
             for _ in range(iters):
                 t = time.perf_counter()
                 model(batch)
+                _sync(batch)
                 times.append(time.perf_counter() - t)
             round_fps.append(batch["images"].shape[0] * iters / (time.perf_counter() - r0))
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -101,8 +170,8 @@ def time_inference(model, batch, iters: int, rounds: int, warmup: int = 5) -> di
     }
 
 
-def time_training(model, batch, steps: int) -> float:
-    """Samples/s of AdamW steps (focal loss, fwd + bwd + step) after one warm-up step."""
+def time_training(model, batch, steps: int) -> tuple[float, float]:
+    """(samples/s, process CPU seconds per step) of AdamW steps (focal loss, fwd + bwd + step) after a warm-up step."""
     import torch
     from torchvision.ops import sigmoid_focal_loss
 
@@ -116,17 +185,21 @@ def time_training(model, batch, steps: int) -> float:
         opt.step()
 
     step()
-    t = time.perf_counter()
+    _sync(batch)
+    t, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps):
         step()
-    return batch["images"].shape[0] * steps / (time.perf_counter() - t)
+    _sync(batch)
+    wall, cpu = time.perf_counter() - t, time.process_time() - cpu
+    return batch["images"].shape[0] * steps / wall, cpu / steps
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--set", action="append", default=[], help="config override key=value (repeatable)")
-    ap.add_argument("--out", default="reports/benchmarks/models.json")
+    ap.add_argument("--out", default=None, help="JSON path (default reports/benchmarks/models.json, models-cuda.json on --device cuda)")
+    ap.add_argument("--device", default="cpu", help="torch device: cpu | cuda | cuda:N (default cpu)")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     ap.add_argument("--iters", type=int, default=10, help="timed batch-1 inference passes per round")
     ap.add_argument("--rounds", type=int, default=5, help="inference rounds (best round -> infer_fps_b1)")
@@ -136,11 +209,18 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     import torch
-    from rich.progress import Progress
 
-    from bevbench.config import parse_set_args, resolve
-    from bevbench.data.format import atomic_write_json
+    try:
+        from rich.progress import Progress
+    except ImportError:  # the GPU path needs only torch, torchvision, lightning, timm, torchmetrics
+        Progress = _PlainProgress
+
+    from bevbench.config import apply_overrides, parse_set_args, resolve
+    from bevbench.io import atomic_write_json
     from bevbench.models import build_model, count_parameters
+
+    device = args.device
+    args.out = args.out or ("reports/benchmarks/models.json" if device == "cpu" else f"reports/benchmarks/models-{device.split(':')[0]}.json")
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -165,23 +245,30 @@ def main(argv: list[str] | None = None) -> int:
     with Progress() as progress:
         task = progress.add_task("models", total=len(variants) * 3)
         for key in variants:
-            name, n_cam = VARIANTS[key]
-            mcfg = dataclasses.replace(cfg.model, name=name)
+            name, n_cam, overrides = VARIANTS[key]
+            mcfg = apply_overrides(cfg, {**overrides, "model.name": name}).model
             torch.manual_seed(0)
-            model = build_model(mcfg, cfg.bev, n_cam, image_hw).eval()
-            b1 = synthetic_batch(cfg, n_cam, 1)
+            model = build_model(mcfg, cfg.bev, n_cam, image_hw).to(device).eval()
+            b1 = _to(synthetic_batch(cfg, n_cam, 1), device)
             progress.update(task, description=f"{key}: flops")
-            res = {"params": count_parameters(model), "gflops": round(count_gflops(model, b1), 3)}
+            res = {"variant": mcfg.variant, "overrides": overrides, "params": count_parameters(model),
+                   "gflops": round(count_gflops(model, b1), 3)}
             progress.advance(task)
             progress.update(task, description=f"{key}: inference")
             model = model.to(memory_format=torch.channels_last)
             res.update(time_inference(model, b1, args.iters, args.rounds))
             progress.advance(task)
             progress.update(task, description=f"{key}: training")
-            res["train_samples_per_s"] = (  # --train-steps 0 skips training (null)
-                round(time_training(model, synthetic_batch(cfg, n_cam, train_batch), args.train_steps), 3)
-                if args.train_steps > 0 else None)
-            res.update(train_batch=train_batch, cameras=n_cam, model=name)
+            res["train_samples_per_s"] = res["train_cpu_s_per_step"] = None  # --train-steps 0 skips training
+            if args.train_steps > 0:
+                sps, cpu = time_training(model, _to(synthetic_batch(cfg, n_cam, train_batch), device), args.train_steps)
+                res.update(train_samples_per_s=round(sps, 3), train_cpu_s_per_step=round(cpu, 2))
+                # the preset's full run at this rate: train.epochs x generate.frames_train samples (paper: 50 x 19,287)
+                res.update(train_s_per_step=round(train_batch / sps, 4),
+                           projected_train_hours=round(cfg.train.epochs * cfg.generate.frames_train / sps / 3600, 2))
+                progress.console.print(f"{key}: {res['train_s_per_step']} s/step (batch {train_batch}) -> projected "
+                                       f"{cfg.train.epochs}-epoch {args.preset} run: {res['projected_train_hours']} h")
+            res.update(train_batch=train_batch, cameras=n_cam, model=name, device=device)
             progress.advance(task)
             out[key] = res
             progress.console.print(f"{key}: {res}")
