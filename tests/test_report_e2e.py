@@ -29,14 +29,17 @@ def town02_report(town02_result):
 def test_smoke_report_tables_have_six_rows_with_numbers(town02_report):
     out = town02_report
     iou = pd.read_csv(out / "iou.csv")
-    assert list(iou["model"]) == list(MODEL_ORDER)
+    ours = iou[iou["source"] == "ours"]
+    assert list(ours["model"]) == list(MODEL_ORDER)
+    assert list(iou.loc[iou["source"] == "study", "model"]) == [f"{m} (study)" for m in MODEL_ORDER]  # the study's Table 3
     for col in ("Road", "Trajectory", "Lane"):
         assert iou[col].between(0, 1).all(), col  # a number for every model and channel
+        assert ours[f"{col} Δ"].notna().all(), col
     md = (out / "iou.md").read_text().strip().splitlines()
-    assert len(md) == 2 + 6 and all(line.count("|") == 5 for line in md)
-    assert md[0] == "| Model | Road | Trajectory | Lane |" and sum("**" in line for line in md[2:]) >= 3
+    assert len(md) == 2 + 12 and all(line.count("|") == 8 for line in md)
+    assert md[0] == "| Model | Road | Trajectory | Lane | Road Δ | Trajectory Δ | Lane Δ |" and sum("**" in line for line in md[2:]) >= 3
     tex = (out / "iou.tex").read_text()
-    assert tex.count(r"\\") == 7 and r"\toprule" in tex and r"\bottomrule" in tex
+    assert tex.count(r"\\") == 13 and r"\toprule" in tex and r"\bottomrule" in tex
     frame = pd.read_csv(out / "frame.csv")
     assert len(frame) == 6
     eff = pd.read_csv(out / "efficiency.csv")
@@ -51,7 +54,11 @@ def test_smoke_report_figures_exist_and_are_not_blank(town02_report):
     report = (town02_report / "report.md").read_text()
     for name in FIGURES:
         assert f"]({name})" in report
-    assert "## IoU per channel" in report and "Summary on Town02" in report
+    assert "## IoU per channel" in report and "Summary on Town02" in report and "## Findings" in report
+    js = json.loads((town02_report / "report.json").read_text())
+    assert [f["id"] for f in js["findings"]] == [f"F{i}" for i in range(1, 8)]
+    if js["iou_valthr"] is not None:  # the evaluation selected thresholds on the validation route
+        assert png_is_nonblank(town02_report / "iou_threshold.png") and "](iou_valthr.csv)" in report
 
 
 def test_inference_grid_agrees_with_evaluation(town02_result):

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from bevbench.report import findings as FD
+from bevbench.report.document import findings_markdown
 from bevbench.report.reference import IOU, study_runs
 from bevbench.report.tables import MODEL_ORDER
 
@@ -172,13 +173,13 @@ def test_valthr_verdicts_beside_the_fixed_ones():
     assert v["F2"]["valthr"] == FD.REPRODUCED
     assert v["F4"]["valthr"] == v["F4"]["fixed"] == FD.REPRODUCED  # the losses do not depend on the threshold
     assert v["F5"]["valthr"] == FD.NOT_CHECKED  # per-frame IoU exists at the fixed threshold only
-    md = FD.to_markdown(FD.scorecard(runs, segment_frames(), "Town02"))
+    md = findings_markdown(FD.scorecard(runs, segment_frames(), "Town02"))
     assert "| F1 |" in md and "**reproduced** | not reproduced |" in md and "thresholds absent" not in md
 
 
 def test_markdown_and_json_name_the_numbers():
     card = FD.scorecard(sweep_runs(), segment_frames(), "Town02")
-    md = FD.to_markdown(card)
+    md = findings_markdown(card)
     assert md.startswith("## Findings") and md.count("thresholds absent") == 8  # 7 rows + the sentence
     assert "unet-focal-4cam (0.300) > 1.5 × cvt-focal-4cam (0.150): holds; UNet +200% vs CVT (study +156%)" in md
     assert "L1 − focal -0.0047" in md

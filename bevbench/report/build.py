@@ -187,7 +187,7 @@ def build_report(
         valthr = TH.valthr_table(runs, town)
         if valthr is not None:
             _write_table(result, "iou_valthr", valthr, f"IoU per channel on {town} at the thresholds selected on the validation route ({ci_note}); "
-                         f"thr: the selected threshold, Δ: gain over {result.fixed_threshold:g}")
+                         f"thr: the selected threshold, gain: over {result.fixed_threshold:g}")
         else:
             result.notes.append(f"no {town}/iou_*_valthr metrics (runs evaluated before threshold selection): no val-selected IoU table")
         step("tables")

@@ -1,5 +1,6 @@
-"""The report's two tying documents: ``report.md`` (tables and figures inline) and ``report.json`` (the key
-numbers, machine-readable), from a :class:`bevbench.report.build.ReportResult`."""
+"""The report's two tying documents: ``report.md`` (tables and figures inline, and the Findings scorecard of
+:mod:`bevbench.report.findings` rendered by :func:`findings_markdown`) and ``report.json`` (the key numbers,
+machine-readable), from a :class:`bevbench.report.build.ReportResult`."""
 from __future__ import annotations
 
 import math
@@ -15,6 +16,9 @@ from bevbench.report import tables as T
 
 if TYPE_CHECKING:
     from bevbench.report.build import ReportResult
+
+#: report.md lists every comparison of a finding up to this many, else only the telling ones.
+MAX_LISTED = 8
 
 
 def json_default(obj: Any) -> Any:
@@ -92,7 +96,7 @@ def report_md(result: ReportResult, ci_note: str) -> str:
             "### IoU at the validation-selected thresholds",
             "",
             "The same IoU with one threshold per channel and model, selected on the validation route (Town01 route 00) "
-            f"by the evaluation; `thr` is the selected threshold (mean over seeds), `Δ` the gain over {result.fixed_threshold:g}. "
+            f"by the evaluation; `thr` is the selected threshold (mean over seeds), `gain` the IoU gained over {result.fixed_threshold:g}. "
             + ("On Town01 the thresholds were selected on these same frames, so this is an optimistic figure. " if t == "Town01" else "")
             + f"The headline stays the fixed {result.fixed_threshold:g}. [LaTeX](iou_valthr.tex), [CSV](iou_valthr.csv).",
             "",
@@ -107,7 +111,7 @@ def report_md(result: ReportResult, ci_note: str) -> str:
             "",
         ]
     if result.findings:
-        parts.append(FD.to_markdown(result.findings, result.fixed_threshold))
+        parts.append(findings_markdown(result.findings, result.fixed_threshold))
     if "frame" in result.tables:
         parts += [
             f"## One frame: route {result.route:02d}, frame {result.frame}",
@@ -155,3 +159,59 @@ def report_md(result: ReportResult, ci_note: str) -> str:
     if result.notes:
         parts += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
     return "\n".join(parts) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------- findings
+def _verdict_cell(outcome: FD.Outcome | None, bold: bool = False) -> str:
+    if outcome is None:
+        return "thresholds absent"
+    if outcome.verdict == FD.NOT_CHECKED:
+        return "–"
+    return f"**{outcome.verdict}**" if bold else outcome.verdict
+
+
+def findings_markdown(findings: list[FD.Finding], fixed_threshold: float = 0.5) -> str:
+    """The ``## Findings`` section: the scorecard table, then the comparisons behind each verdict."""
+    lines = [
+        "## Findings",
+        "",
+        "The study's claims checked on this sweep. A comparison holds or fails on the means; where a model has "
+        "several seeds and the two 95% intervals overlap it is *overlap*. A finding is reproduced when every "
+        "comparison holds, not reproduced when one fails, inconclusive when none fails but some overlap; "
+        "`–` where the sweep lacks the numbers. \"The study\" is the same check on the study's own tables. "
+        "The rules of each finding are in docs/report.md.",
+        "",
+        f"| | Claim | The study | at {fixed_threshold:g} | at val-selected thresholds |",
+        "|:---|:---|:---|:---|:---|",
+    ]
+    for f in findings:
+        study = f"{f.study_says}: {f.study.verdict}" if f.study.verdict != FD.NOT_CHECKED else f.study_says
+        lines.append(f"| {f.id} | {f.claim} | {study} | {_verdict_cell(f.fixed, bold=True)} | {_verdict_cell(f.valthr)} |")
+    if all(f.valthr is None for f in findings):
+        lines += ["", "The runs carry no `_valthr` IoU (evaluated before threshold selection): thresholds absent."]
+    lines += ["", "### The numbers behind each verdict", "",
+              f"Comparisons as `A (mean ± 95% half-width) > B`; with more than {MAX_LISTED} only those that do not hold and "
+              "the closest that do are listed (all of them are in report.json).", ""]
+    for f in findings:
+        lines.append(f"**{f.id}** {f.claim}.")
+        lines.append("")
+        for name, outcome in ((f"at {fixed_threshold:g}", f.fixed), ("at val-selected thresholds", f.valthr), ("on the study's numbers", f.study)):
+            if outcome is None:
+                continue
+            lines.append(f"- {name}: **{outcome.verdict}** ({outcome.tally()})")
+            if outcome is f.study:
+                continue  # the study's numbers are in the IoU table
+            lines += [f"  - {c.text()}" for c in _listed(outcome.checks)]
+            if outcome.checks:
+                lines += [f"  - note: {n}" for n in outcome.notes]
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def _listed(checks: list[FD.Check]) -> list[FD.Check]:
+    """All ``checks`` when few, else those that do not hold and the two closest that do (in their order)."""
+    if len(checks) <= MAX_LISTED:
+        return checks
+    keep = {id(c) for c in checks if c.outcome != FD.HOLDS}
+    keep |= {id(c) for c in sorted((c for c in checks if c.outcome == FD.HOLDS), key=lambda c: c.margin)[:2]}
+    return [c for c in checks if id(c) in keep]

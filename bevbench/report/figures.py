@@ -335,7 +335,7 @@ def iou_threshold(curves: pd.DataFrame, selected: pd.DataFrame, fixed: float = 0
         ax.set_xlim(0, 1)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("dataset-level IoU")
-    axes[0].set_ylim(bottom=0)
+    axes[0].set_ylim(0, 1.02)
     handles, names = axes[0].get_legend_handles_labels()
     handles += [plt.Line2D([], [], color="0.3", ls="--", label=f"fixed threshold {fixed:g}"),
                 plt.Line2D([], [], ls="", marker="D", color="0.6", mec="black", ms=8, label="validation-selected threshold")]

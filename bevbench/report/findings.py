@@ -62,8 +62,6 @@ WELL_ABOVE = 1.5
 #: IoU margin of "at least as good" (F6) and "do not beat" (F7).
 MARGIN = 0.01
 VALTHR = "_valthr"
-#: report.md lists every comparison of a finding up to this many, else only the telling ones.
-MAX_LISTED = 8
 BUDGET_PARAMS = ("train.max_steps", "train.epochs", "train.batch_size")
 _NAME = re.compile(r"^(?P<model>[a-z0-9]+)-(?P<loss>[a-z0-9]+)-(?P<cams>\d+)cam$")
 _CHANNEL = {"road": "road", "route": "trajectory", "lane": "lane"}
@@ -427,62 +425,6 @@ def scorecard(runs: pd.DataFrame, per_frame: pd.DataFrame | None, town: str) -> 
         ref = check(Inputs(study, None, town)) if thresholded else Outcome(NOT_CHECKED, [], ["the study gives the claim, not the numbers"])
         out.append(Finding(fid, claim, says, fixed, vt, ref))
     return out
-
-
-# ----------------------------------------------------------------------------------------------- rendering
-def _cell(outcome: Outcome | None, bold: bool = False) -> str:
-    if outcome is None:
-        return "thresholds absent"
-    if outcome.verdict == NOT_CHECKED:
-        return "–"
-    return f"**{outcome.verdict}**" if bold else outcome.verdict
-
-
-def to_markdown(findings: list[Finding], fixed_threshold: float = 0.5) -> str:
-    """The ``## Findings`` section: the scorecard table, then the comparisons behind each verdict."""
-    lines = [
-        "## Findings",
-        "",
-        "The study's claims checked on this sweep. A comparison holds or fails on the means; where a model has "
-        "several seeds and the two 95% intervals overlap it is *overlap*. A finding is reproduced when every "
-        "comparison holds, not reproduced when one fails, inconclusive when none fails but some overlap; "
-        "`–` where the sweep lacks the numbers. \"The study\" is the same check on the study's own tables. "
-        "The rules of each finding are in docs/report.md.",
-        "",
-        f"| | Claim | The study | at {fixed_threshold:g} | at val-selected thresholds |",
-        "|:---|:---|:---|:---|:---|",
-    ]
-    for f in findings:
-        study = f"{f.study_says}: {f.study.verdict}" if f.study.verdict != NOT_CHECKED else f.study_says
-        lines.append(f"| {f.id} | {f.claim} | {study} | {_cell(f.fixed, bold=True)} | {_cell(f.valthr)} |")
-    if all(f.valthr is None for f in findings):
-        lines += ["", "The runs carry no `_valthr` IoU (evaluated before threshold selection): thresholds absent."]
-    lines += ["", "### The numbers behind each verdict", "",
-              f"Comparisons as `A (mean ± 95% half-width) > B`; with more than {MAX_LISTED} only those that do not hold and "
-              "the closest that do are listed (all of them are in report.json).", ""]
-    for f in findings:
-        lines.append(f"**{f.id}** {f.claim}.")
-        lines.append("")
-        for name, outcome in ((f"at {fixed_threshold:g}", f.fixed), ("at val-selected thresholds", f.valthr), ("on the study's numbers", f.study)):
-            if outcome is None:
-                continue
-            lines.append(f"- {name}: **{outcome.verdict}** ({outcome.tally()})")
-            if outcome is f.study:
-                continue  # the study's numbers are in the IoU table
-            lines += [f"  - {c.text()}" for c in _listed(outcome.checks)]
-            if outcome.checks:
-                lines += [f"  - note: {n}" for n in outcome.notes]
-        lines.append("")
-    return "\n".join(lines) + "\n"
-
-
-def _listed(checks: list[Check]) -> list[Check]:
-    """All ``checks`` when few, else those that do not hold and the two closest that do (in their order)."""
-    if len(checks) <= MAX_LISTED:
-        return checks
-    keep = {id(c) for c in checks if c.outcome != HOLDS}
-    keep |= {id(c) for c in sorted((c for c in checks if c.outcome == HOLDS), key=lambda c: c.margin)[:2]}
-    return [c for c in checks if id(c) in keep]
 
 
 def to_json(findings: list[Finding]) -> list[dict[str, Any]]:

@@ -7,7 +7,7 @@ seeds with its 95% confidence interval from the t-distribution (``mean ± half-w
 
 Helper columns are never displayed: ``<col> ci``, ``<col> n``, ``<col> frames`` and ``source``. Rows whose
 ``source`` is ``study`` (the study's own values, :mod:`bevbench.report.reference`) are shown with the label in
-italics and never bold; columns ``<col> Δ`` (differences) are signed and blank where undefined; ``<col> thr``
+italics and never bold; columns ``<col> Δ`` / ``<col> gain`` (differences) are signed and blank where undefined; ``<col> thr``
 (thresholds) have two digits; neither is ever bold.
 """
 from __future__ import annotations
@@ -24,6 +24,8 @@ from bevbench.data.format import SEGMENTS
 MODEL_ORDER = ("cvt-focal-3cam", "cvt-l1-3cam", "cvt-focal-4cam", "cvt-l1-4cam", "unet-focal-4cam", "unet-l1-4cam")
 #: Table columns (paper headings) -> channel key of the metrics (``{split}/iou_<key>``).
 IOU_COLUMNS = {"Road": "road", "Trajectory": "route", "Lane": "lane"}
+#: Column suffixes of differences: shown signed, blank where undefined, never bold.
+SIGNED = (" Δ", " gain")
 
 
 def model_sort_key(label: str) -> tuple[int, str]:
@@ -134,6 +136,8 @@ def _best_mask(values: pd.Series, higher_is_better: bool = True) -> pd.Series:
 def _fmt(value: float, ci: float | None, digits: int, pm: str, signed: bool = False) -> str:
     if value is None or not np.isfinite(value):
         return "" if signed else "–"
+    if signed:
+        value = round(float(value), digits) + 0.0  # no "-0.000"
     text = f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
     if ci is not None and np.isfinite(ci):
         text += f"{pm}{ci:.{digits}f}"
@@ -141,7 +145,7 @@ def _fmt(value: float, ci: float | None, digits: int, pm: str, signed: bool = Fa
 
 
 def _never_bold(column: str) -> bool:
-    return column.startswith("Params") or column.endswith((" Δ", " thr"))
+    return column.startswith("Params") or column.endswith((*SIGNED, " thr"))
 
 
 def _cells(table: pd.DataFrame, columns: Sequence[str], digits: dict[str, int], pm: str, bold, italic, escape=str) -> list[list[str]]:
@@ -156,7 +160,7 @@ def _cells(table: pd.DataFrame, columns: Sequence[str], digits: dict[str, int], 
         for c in columns:
             ci = table[f"{c} ci"].iloc[i] if f"{c} ci" in table.columns else None
             default = 2 if c.endswith(" thr") else 3
-            text = _fmt(table[c].iloc[i], ci, digits.get(c, default), pm, signed=c.endswith(" Δ"))
+            text = _fmt(table[c].iloc[i], ci, digits.get(c, default), pm, signed=c.endswith(SIGNED))
             if masks[c].iloc[i] and text not in ("–", "") and not _never_bold(c) and not study.iloc[i]:
                 text = bold(text)
             row.append(text)

@@ -49,7 +49,7 @@ def has_valthr(runs: pd.DataFrame, split: str) -> bool:
 def valthr_table(runs: pd.DataFrame, split: str) -> pd.DataFrame | None:
     """IoU per channel on ``split`` at the validation-selected thresholds (mean ± 95% CI over seeds, like
     :func:`bevbench.report.tables.iou_table`), the mean selected threshold ``<Heading> thr`` and the gain over
-    the fixed threshold ``<Heading> Δ`` (``_valthr`` minus fixed IoU); None when no run carries the metrics."""
+    the fixed threshold ``<Heading> gain`` (``_valthr`` minus fixed IoU); None when no run carries the metrics."""
     if not has_valthr(runs, split):
         return None
     table = iou_table(runs, split, suffix=SUFFIX)
@@ -58,7 +58,7 @@ def valthr_table(runs: pd.DataFrame, split: str) -> pd.DataFrame | None:
     for heading, key in IOU_COLUMNS.items():
         table[f"{heading} thr"] = thr[key].reindex(table.index)
     for heading in IOU_COLUMNS:
-        table[f"{heading} Δ"] = table[heading] - fixed[heading].reindex(table.index)
+        table[f"{heading} gain"] = table[heading] - fixed[heading].reindex(table.index)
     return table
 
 
