@@ -318,7 +318,10 @@ def evaluate(
         module = load_checkpoint(best)
     grid = [float(v) for v in cfg.train.threshold_grid]
     thresholds = _logged_thresholds(run)  # selected by an earlier evaluation of this run: never re-selected
-    is_val = set(parse_route_list(spec)) == set(parse_route_list(cfg.loader.val))
+    available: dict[str, list[int]] = {}
+    for town, rid in fmt.list_routes(data_dir):
+        available.setdefault(town, []).append(rid)
+    is_val = set(parse_route_list(spec, available)) == set(parse_route_list(cfg.loader.val, available, field="loader.val"))
     if thresholds is None and not is_val:  # select on the validation routes first, whatever split comes first
         _test_pass(module, cfg, data_dir, cfg.loader.val, "val", run_dir, field="loader.val (threshold selection)")
         thresholds = _select_and_log(mlflow_client, run_id, cfg, module.threshold_curve, run_dir)
