@@ -53,6 +53,8 @@ import pandas as pd
 
 from bevbench.report.reference import VAL_LOSS_EXCESS, study_runs
 from bevbench.report.tables import mean_ci, order_models
+from bevbench.report.thresholds import SUFFIX as VALTHR
+from bevbench.report.thresholds import has_valthr
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE, NOT_CHECKED = "reproduced", "not reproduced", "inconclusive", "not checked"
 HOLDS, FAILS, OVERLAP = "holds", "fails", "overlap"
@@ -61,7 +63,6 @@ TRAIN_TOWN, TEST_TOWN = "Town01", "Town02"
 WELL_ABOVE = 1.5
 #: IoU margin of "at least as good" (F6) and "do not beat" (F7).
 MARGIN = 0.01
-VALTHR = "_valthr"
 BUDGET_PARAMS = ("train.max_steps", "train.epochs", "train.batch_size")
 _NAME = re.compile(r"^(?P<model>[a-z0-9]+)-(?P<loss>[a-z0-9]+)-(?P<cams>\d+)cam$")
 _CHANNEL = {"road": "road", "route": "trajectory", "lane": "lane"}
@@ -403,15 +404,9 @@ CLAIMS: tuple[tuple[str, str, str, Callable[[Inputs], Outcome], bool], ...] = (
 )
 
 
-def has_valthr(runs: pd.DataFrame) -> bool:
-    """True when some run carries a ``*_valthr`` IoU metric."""
-    cols = [c for c in runs.columns if c.startswith("metrics.") and c.endswith(VALTHR)]
-    return any(runs[c].notna().any() for c in cols)
-
-
 def scorecard(runs: pd.DataFrame, per_frame: pd.DataFrame | None, town: str) -> list[Finding]:
     """Every finding of :data:`CLAIMS` on the sweep's ``runs`` (and ``per_frame`` IoU of ``town`` for F5)."""
-    valthr = has_valthr(runs)
+    valthr = any(has_valthr(runs, t) for t in (TRAIN_TOWN, TEST_TOWN))
     study = study_runs()
     out = []
     for fid, claim, says, check, thresholded in CLAIMS:
