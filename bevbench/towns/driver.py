@@ -29,7 +29,7 @@ spacing follows speed). Everything is a pure function of the route and the seed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -94,6 +94,45 @@ class ExpertNoiser:
                 self.state = "idle"
                 self._wait = self._gap()
         return self.offset
+
+    def to_state(self) -> dict:
+        """Everything a resumed run needs to continue bit for bit (JSON-able): the spec, the phase (``state``),
+        the offset, the signed ramp rate, the ramp-up and idle times left (an infinite wait as None) and the
+        generator's ``bit_generator.state``."""
+        return {
+            "spec": {**asdict(self.spec), "extra_s": list(self.spec.extra_s)},
+            "state": self.state,
+            "offset": float(self.offset),
+            "rate": float(self._rate),
+            "left": float(self._left),
+            "wait": None if math.isinf(self._wait) else float(self._wait),
+            "rng": self.rng.bit_generator.state,
+        }
+
+    @classmethod
+    def from_state(cls, data: dict) -> "ExpertNoiser":
+        """The noiser :meth:`to_state` saved (after a JSON round trip too)."""
+        spec = NoiserSpec(**{**data["spec"], "extra_s": tuple(data["spec"]["extra_s"])})
+        rng_state = data["rng"]
+        bit_gen = getattr(np.random, rng_state["bit_generator"])()
+        bit_gen.state = rng_state
+        self = cls.__new__(cls)
+        self.spec, self.rng = spec, np.random.Generator(bit_gen)
+        self.state, self.offset = str(data["state"]), float(data["offset"])
+        self._rate, self._left = float(data["rate"]), float(data["left"])
+        self._wait = math.inf if data["wait"] is None else float(data["wait"])
+        return self
+
+
+def study_noisers(seed_seq: list[int] | int, params) -> tuple[ExpertNoiser | None, ExpertNoiser | None]:
+    """(steering noiser, throttle noiser) of ``params.steer`` / ``params.throttle`` (None where that spec is
+    None), seeded from ``seed_seq`` (e.g. :func:`bevbench.data.frames.drive_seed`): a parent generator draws
+    one seed for the steering noiser, then one for the throttle noiser. :func:`drive_route` and the recorder's
+    drive mode use it, so both get the same noise for the same seed."""
+    rng = np.random.default_rng(seed_seq)
+    steer = ExpertNoiser(params.steer, np.random.default_rng(rng.integers(1 << 62))) if params.steer else None
+    throttle = ExpertNoiser(params.throttle, np.random.default_rng(rng.integers(1 << 62))) if params.throttle else None
+    return steer, throttle
 
 
 # ----------------------------------------------------------------------------------------------- driver
@@ -211,9 +250,7 @@ def drive_route(route: Route, params: DriverParams, seed_seq: list[int] | int, *
     p = params
     if len(route.s) < 2 or route.length_m <= 1.0:
         raise BevbenchError("route too short to drive", field=f"{route.town} route {route.route_id}")
-    rng = np.random.default_rng(seed_seq)
-    steer_noise = ExpertNoiser(p.steer, np.random.default_rng(rng.integers(1 << 62))) if p.steer else None
-    throttle_noise = ExpertNoiser(p.throttle, np.random.default_rng(rng.integers(1 << 62))) if p.throttle else None
+    steer_noise, throttle_noise = study_noisers(seed_seq, p)
     track = _RouteTrack(route)
     kappa = curvature(route)
     s_grid = track.s
