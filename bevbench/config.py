@@ -250,6 +250,7 @@ class RecordConfig:
     kd: float = 0.0
     max_lateral_m: float = 3.0  # drive mode: further off the route is an error
     stuck_s: float = 30.0  # drive mode: simulated seconds without progress is an error
+    noise: bool = True  # drive mode: the study's expert noisers on steer and throttle (False: noise-free follower)
 
 
 @dataclass

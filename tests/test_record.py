@@ -249,6 +249,8 @@ from bevbench.errors import BevbenchError  # noqa: E402
 from bevbench.geometry import carla_matrix, intrinsics_from_fov  # noqa: E402
 from bevbench.geometry import BevGrid  # noqa: E402
 from bevbench.record.recorder import RecordJob, frame_positions, project_on_route, record, route_spacings  # noqa: E402
+from bevbench.towns.driver import STUDY_STEER, STUDY_THROTTLE  # noqa: E402
+from dataclasses import asdict  # noqa: E402
 
 
 def tree_digest(root: Path) -> dict[str, str]:
@@ -371,9 +373,9 @@ def test_cameras_attached_from_rig(tmp_path):
         ("front", 1.2, 0.0, 90.0, 32, 24), ("rear", -1.5, 180.0, 100.0, 32, 24)]
 
 
-@pytest.mark.parametrize("mode", ["teleport", "drive"])
-def test_resume_after_lost_connection_equals_uninterrupted(tmp_path, mode):
-    cfg = small_config(**{"record.mode": mode})
+@pytest.mark.parametrize("mode,noise", [("teleport", True), ("drive", True), ("drive", False)], ids=["teleport", "drive-noise", "drive-no-noise"])
+def test_resume_after_lost_connection_equals_uninterrupted(tmp_path, mode, noise):
+    cfg = small_config(**{"record.mode": mode, "record.noise": noise})
     ref = tmp_path / "ref"
     ref_server, _ = run_job(ref, cfg, spacing_m=3.0)
     want = tree_digest(ref)
@@ -386,8 +388,15 @@ def test_resume_after_lost_connection_equals_uninterrupted(tmp_path, mode):
     # frames so far intact: every frame the progress file lists has all its files, readable
     partial = [p for p in (out / ".record" / "Town01").glob("route_*.json")]
     assert len(partial) == 1
-    rows = json.loads(partial[0].read_text())["rows"]
+    saved = json.loads(partial[0].read_text())
+    rows = saved["rows"]
     assert 0 < len(rows)
+    if mode == "drive":  # the noisers' state went into the progress file with the rest of the drive state
+        assert (saved["drive"]["noise"] is not None) == noise and saved["fingerprint"]["noise"] == (noise and {
+            "seed": 0, "steer": {**asdict(STUDY_STEER), "extra_s": list(STUDY_STEER.extra_s)},
+            "throttle": {**asdict(STUDY_THROTTLE), "extra_s": list(STUDY_THROTTLE.extra_s)}})
+        if noise:
+            assert saved["drive"]["noise"]["steer"]["rng"]["bit_generator"] == "PCG64"
     rdir = out / "Town01" / partial[0].stem
     assert not (rdir / fmt.INDEX).exists()
     for row in rows:
@@ -468,7 +477,7 @@ def test_bad_weather_in_route_file_is_an_error(tmp_path):
 
 
 def test_drive_mode_follows_route(tmp_path):
-    cfg = small_config(**{"record.mode": "drive"})
+    cfg = small_config(**{"record.mode": "drive", "record.noise": False})  # the noise-free follower
     FakeBev.calls.clear()
     server, results = run_job(tmp_path, cfg, spacing_m=2.0, route_ids=[0])
     assert server.physics is True

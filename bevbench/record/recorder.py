@@ -14,14 +14,15 @@ Flow of :func:`record`:
 4. per route, frames at ``s_k`` along the dense route (:func:`frame_positions`), either **teleport**
    (``set_transform``, ``settle_ticks`` ticks, one capture tick; the pose written is the route pose with z,
    pitch and roll of the server's road there, :meth:`Server.road_pose`) or
-   **drive** (pure-pursuit steering + PID speed on ``VehicleControl``; a frame is captured on the first
+   **drive** (pure-pursuit steering + PID speed on ``VehicleControl``, perturbed by the study's expert noisers
+   unless ``record.noise`` is off, :mod:`bevbench.record.noise`; a frame is captured on the first
    tick at which the ego's projection on the route passes ``s_k``; the pose written is the ego's own);
 5. per frame :func:`bevbench.data.format.write_frame`, then the route's progress file
    ``<out>/.record/<town>/route_<id>.json`` (atomic); ``index.csv`` last when the route is complete.
 
 Resume: the same command again skips complete routes, checks that a partial route's settings are the ones it
-was started with, and continues after its last frame (drive mode: from the saved ego pose, speed and
-controller state). Whatever stops a run (a lost connection, Ctrl-C, a bug), the server is returned to
+was started with, and continues after its last frame (drive mode: from the saved ego pose, speed,
+controller and noiser state). Whatever stops a run (a lost connection, Ctrl-C, a bug), the server is returned to
 asynchronous mode and the actors are destroyed.
 """
 from __future__ import annotations
@@ -42,6 +43,7 @@ from bevbench.data import format as fmt
 from bevbench.data.generate import allocate_frames
 from bevbench.errors import BevbenchError
 from bevbench.geometry import BevGrid, world_to_ego_xy
+from bevbench.record.noise import DriveNoise, noise_fingerprint
 from bevbench.record.server import POSE_KEYS, CameraSpec, Server, weather_kwargs
 
 #: Version of the progress files under ``<out>/.record/``.
@@ -194,22 +196,39 @@ class RouteFollower:
         r = cfg.record
         return cls(r.target_speed_mps, r.turn_speed_mps, r.lookahead_m, r.wheelbase_m, r.max_steer_deg, r.kp, r.ki, r.kd, r.fixed_delta_s, layer.frame_pose, layer.segment_at)
 
-    def step(self, route, pose: dict[str, float], speed: float, s_m: float) -> tuple[float, float, float]:
+    def step(self, route, pose: dict[str, float], speed: float, s_m: float, noise: tuple[float, float] | None = None) -> tuple[float, float, float]:
         """One control step -> (throttle [0,1], steer [-1,1], brake [0,1]) for the ego at ``pose`` / ``speed`` (m/s)
-        whose projection on the route is ``s_m`` metres."""
+        whose projection on the route is ``s_m`` metres. ``noise`` = (steering offset, throttle offset) of the
+        study's noisers (:mod:`bevbench.record.noise`): added to the steer and to the longitudinal command
+        before clipping, as the generator's driver does."""
+        u, steer = self.command(route, pose, speed, s_m)
+        if noise is not None:
+            steer, u = steer + noise[0], u + noise[1]
+        return to_control(u, steer)
+
+    def command(self, route, pose: dict[str, float], speed: float, s_m: float) -> tuple[float, float]:
+        """The follower's own command before clipping -> (longitudinal ``u``: > 0 throttle, < 0 brake; steer);
+        advances the PID state."""
         look = self.frame_pose(route, min(s_m + self.lookahead_m, route.length_m))
         tx, ty = world_to_ego_xy(np.array([[look["x"], look["y"]]]), pose["x"], pose["y"], pose["yaw"])[0]
         ld = max(math.hypot(tx, ty), 1e-3)
         alpha = math.atan2(ty, tx)
         wheel = math.atan2(2.0 * self.wheelbase_m * math.sin(alpha), ld)  # radians, > 0 right
-        steer = float(np.clip(math.degrees(wheel) / self.max_steer_deg, -1.0, 1.0))
+        steer = math.degrees(wheel) / self.max_steer_deg
         target = self.turn_speed_mps if self.segment_at(route, s_m) != "straight" else self.target_speed_mps
         error = target - speed
         self.state.integral = float(np.clip(self.state.integral + error * self.dt, -10.0, 10.0))
         deriv = (error - self.state.last_error) / self.dt
         self.state.last_error = error
         u = self.kp * error + self.ki * self.state.integral + self.kd * deriv
-        return float(np.clip(u, 0.0, 1.0)), steer, float(np.clip(-u, 0.0, 1.0))
+        return float(u), float(steer)
+
+
+def to_control(u: float, steer: float) -> tuple[float, float, float]:
+    """Longitudinal command ``u`` and steer -> ``VehicleControl`` (throttle [0,1], steer [-1,1], brake [0,1]):
+    both clipped to [-1, 1], positive ``u`` is throttle, negative brake."""
+    u = float(np.clip(u, -1.0, 1.0))
+    return float(np.clip(u, 0.0, 1.0)), float(np.clip(steer, -1.0, 1.0)), float(np.clip(-u, 0.0, 1.0))
 
 
 # ============================================================================================ town layer seam
@@ -330,6 +349,8 @@ def record_route(
     fingerprint = {**fingerprint, "spacing_m": round(float(spacing_m), 9), "frames": int(len(s_frames))}
     progress = _read_progress(ppath)
     if progress is not None:
+        if "controller" in progress["fingerprint"]:  # drive mode: progress files from before record.noise were noise-free
+            progress["fingerprint"].setdefault("noise", False)
         _check_fingerprint(ppath, progress["fingerprint"], fingerprint)
     else:
         progress = {"version": PROGRESS_VERSION, "fingerprint": fingerprint, "rows": [], "drive": None}
@@ -381,14 +402,17 @@ def _drive(server: Server, route, s_frames: np.ndarray, rows: list, saved: dict 
     """Drive the ego along the route with :class:`RouteFollower`, capturing a frame as it passes each ``s_k``."""
     rc = cfg.record
     follower = RouteFollower.from_config(cfg, layer)
-    if saved is not None:  # resume: the ego, the controller and its last command as after the last frame written
+    noise = DriveNoise.for_route(cfg, route)  # None: record.noise off
+    if saved is not None:  # resume: the ego, the controller, the noise and the last command as after the last frame written
         pose, speed, s_now = saved["pose"], float(saved["speed"]), float(saved["s_m"])
         follower.state = ControllerState(**saved["controller"])
         stalled, best = float(saved["stalled_s"]), float(saved["best_s_m"])
         throttle, steer, brake = saved["command"]
+        if noise is not None:
+            noise = DriveNoise.from_state(saved["noise"])
     else:
         pose, speed, s_now, stalled, best = server.road_pose(layer.frame_pose(route, 0.0)), 0.0, 0.0, 0.0, 0.0
-        throttle, steer, brake = follower.step(route, pose, speed, s_now)
+        throttle, steer, brake = follower.step(route, pose, speed, s_now, noise.step(rc.fixed_delta_s) if noise else None)
     server.teleport(pose, speed)  # at `speed`, no spin: nothing of the previous route's motion is kept
     server.control(throttle, steer, brake)
     k = len(rows)
@@ -410,13 +434,14 @@ def _drive(server: Server, route, s_frames: np.ndarray, rows: list, saved: dict 
             stalled += rc.fixed_delta_s
             if stalled > rc.stuck_s:
                 raise BevbenchError(f"the ego is stuck on route {route.route_id} at s={s_now:.1f} m for {stalled:.0f} s; use --mode teleport", field="record.mode")
-        throttle, steer, brake = follower.step(route, pose, speed, s_now)
+        throttle, steer, brake = follower.step(route, pose, speed, s_now, noise.step(rc.fixed_delta_s) if noise else None)
         if s_now >= s_frames[k]:
             images = server.read_images(frame_id)
             bev, traj = _bev(gt, route, s_now, pose)
             drive_state = {
                 "pose": dict(pose), "speed": speed, "s_m": s_now, "best_s_m": best, "stalled_s": stalled,
                 "controller": asdict(follower.state), "command": [throttle, steer, brake],
+                "noise": noise.to_state() if noise else None,
             }
             commit(k, images, bev, traj, _pose_row(k, pose, s_now, layer.segment_at(route, s_now)), drive_state)
             k += 1
@@ -515,7 +540,8 @@ def _write_manifest(job: RecordJob, cfg: Config, server_desc: str, results: list
         cameras=list(calibration),
         routes=routes,
         splits=splits,
-        record={"mode": cfg.record.mode, "fixed_delta_s": cfg.record.fixed_delta_s, "vehicle": cfg.record.vehicle},
+        record={"mode": cfg.record.mode, "fixed_delta_s": cfg.record.fixed_delta_s, "vehicle": cfg.record.vehicle,
+                **({"noise": cfg.record.noise} if cfg.record.mode == "drive" else {})},
         config=cfg.to_dict(),
     )
     fmt.write_manifest(job.out, meta)
@@ -558,6 +584,7 @@ def record(server: Server, job: RecordJob, cfg: Config, *, layer: TownLayer | No
         }
         if cfg.record.mode == "drive":
             fingerprint["controller"] = {k: getattr(cfg.record, k) for k in ("target_speed_mps", "turn_speed_mps", "lookahead_m", "wheelbase_m", "max_steer_deg", "kp", "ki", "kd")}
+            fingerprint["noise"] = noise_fingerprint(cfg)
         todo = [r for r in routes if not (fmt.route_dir(job.out, r.town, r.route_id) / fmt.INDEX).is_file()]
         results.extend(RouteResult(r.town, r.route_id, len(fmt.read_index(fmt.route_dir(job.out, r.town, r.route_id))), 0, True) for r in routes if r not in todo)
         if todo:
