@@ -187,7 +187,7 @@ class TrainConfig:
     devices: str = "auto"
     num_nodes: int = 1
     strategy: str = "auto"
-    precision: str = "32-true"
+    precision: str = "32-true"  # Lightning's: 32-true | bf16-mixed (CPU, Ampere+/Hopper GPUs) | 16-mixed (pre-Ampere GPUs)
     tracking_uri: str = ""  # empty: $MLFLOW_TRACKING_URI or sqlite:///<cwd>/mlflow.db
     experiment: str = "bevbench"
     runs_dir: str = "runs"  # checkpoints: runs/<run name>/

@@ -7,7 +7,7 @@ from bevbench.data.cli_args import add_loader_arguments, loader_overrides
 
 #: CLI hardware flags -> config keys (passed through to every child's Lightning Trainer).
 HARDWARE_FLAGS = {"accelerator": "train.accelerator", "devices": "train.devices", "num_nodes": "train.num_nodes",
-                  "strategy": "train.strategy", "runs_dir": "train.runs_dir"}
+                  "strategy": "train.strategy", "precision": "train.precision", "runs_dir": "train.runs_dir"}
 
 
 def register(subparsers) -> None:
@@ -27,6 +27,7 @@ def register(subparsers) -> None:
     p.add_argument("--devices", help="Lightning devices: auto | N | list")
     p.add_argument("--num-nodes", type=int, help="Lightning num_nodes (multi-node DDP)")
     p.add_argument("--strategy", help="Lightning strategy: auto | ddp | ...")
+    p.add_argument("--precision", help="Lightning precision: 32-true (default) | bf16-mixed | 16-mixed | ...")
     p.add_argument("--runs-dir", help="checkpoint root (train.runs_dir)")
     p.add_argument("--set", action="append", nargs="+", default=[], metavar="KEY=VALUE",
                    help="dotted config override, e.g. --set train.lr=1e-3 'sweep.grid=[...]'")

@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     p.add_argument("--devices", default=None, help="train.devices: auto | N | 0,1")
     p.add_argument("--num-nodes", type=int, default=None, help="train.num_nodes")
     p.add_argument("--strategy", default=None, help="train.strategy: auto | ddp | ...")
+    p.add_argument("--precision", default=None,
+                   help="train.precision: 32-true | bf16-mixed (CPU, Ampere+ GPUs) | 16-mixed (older GPUs) | ...")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key, e.g. train.lr=1e-3 (repeatable)")
     add_loader_arguments(p)  # --resample segment, --skip-bad, --camera-names, ...
     p.set_defaults(func=run)
@@ -51,6 +53,7 @@ def run(args) -> int:
         "train.devices": args.devices,
         "train.num_nodes": args.num_nodes,
         "train.strategy": args.strategy,
+        "train.precision": args.precision,
     }
     overrides.update(loader_overrides(args))
     overrides.update(parse_set_args(args.set))

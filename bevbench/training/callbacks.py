@@ -15,8 +15,6 @@ import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
 
-from bevbench.data.format import CHANNELS
-
 #: Display colours (RGB in [0,1]) of the BEV channels, drawn in this order over a dark background.
 CHANNEL_COLOURS = {"road": (0.55, 0.55, 0.58), "route": (0.90, 0.15, 0.15), "lane": (1.0, 0.85, 0.10)}
 BACKGROUND = (0.08, 0.08, 0.10)
@@ -31,6 +29,8 @@ def _mlflow(trainer: "L.Trainer") -> MLFlowLogger | None:
 
 def bev_to_rgb(bev: np.ndarray | torch.Tensor) -> np.ndarray:
     """BEV channels ``[3,h,w]`` (road, lane, route; {0,1} or probabilities, > 0.5 drawn) -> RGB float ``[h,w,3]``."""
+    from bevbench.data.format import CHANNELS  # lazily: StepTimer & co. import without the data stack (cv2, pandas)
+
     bev = bev.detach().float().cpu().numpy() if isinstance(bev, torch.Tensor) else np.asarray(bev, dtype=np.float32)
     rgb = np.empty(bev.shape[1:] + (3,), np.float32)  # [h,w,3]
     rgb[:] = BACKGROUND
@@ -52,6 +52,7 @@ def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: 
     from matplotlib.patches import Patch
 
     from bevbench.data.dataset import denormalize_images
+    from bevbench.data.format import CHANNELS
     from bevbench.training.metrics import per_frame_iou
 
     n = probs.shape[0]
@@ -145,18 +146,36 @@ class CheckpointArtifacts(L.Callback):
 
 
 class StepTimer(L.Callback):
-    """Wall-clock seconds of each training step (batch start to batch end, loading excluded) in ``times``."""
+    """Wall-clock seconds of each training step (batch start to batch end, loading excluded) in ``times``.
+
+    On a CUDA device the timer synchronises the device at both ends, so a step's time includes its kernels
+    (otherwise it would measure only how fast the host queues them). Validation batches go to ``val_times``.
+    """
 
     def __init__(self) -> None:
         super().__init__()
         self.times: list[float] = []
+        self.val_times: list[float] = []
         self._t0 = 0.0
 
+    @staticmethod
+    def _now(pl_module) -> float:
+        if pl_module.device.type == "cuda":
+            torch.cuda.synchronize(pl_module.device)
+        return time.perf_counter()
+
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        self._t0 = time.perf_counter()
+        self._t0 = self._now(pl_module)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.times.append(time.perf_counter() - self._t0)
+        self.times.append(self._now(pl_module) - self._t0)
+
+    def on_validation_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0) -> None:
+        self._t0 = self._now(pl_module)
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        if not trainer.sanity_checking:
+            self.val_times.append(self._now(pl_module) - self._t0)
 
 
 def _one_cycle(trainer: "L.Trainer"):

@@ -38,6 +38,11 @@ THRESHOLD_PARAMS = tuple(f"eval.threshold_{c}" for c in fmt.CHANNELS)
 BEST, LAST = "best.ckpt", "last.ckpt"
 #: Config keys that may differ between a run and its resume (hardware and tracking only).
 RESUME_FREE_KEYS = ("train.accelerator", "train.devices", "train.num_nodes", "train.strategy", "train.tracking_uri", "loader.workers")
+#: ``train.precision`` values passed to Lightning's Trainer (see docs/training.md for which GPU takes which).
+PRECISIONS = ("32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true")
+#: How much older than this process a ``run.json`` may be for a DDP rank > 0 to attach to it (seconds).
+RUN_FILE_SLACK_S = 120.0
+_STARTED = time.time()
 
 
 def default_run_name(cfg: Config) -> str:
@@ -80,6 +85,25 @@ def _devices(value: str | int) -> str | int | list[int]:
         except ValueError as exc:
             raise BevbenchError(f"bad device list {text!r}", field="train.devices") from exc
     return text
+
+
+def validate_precision(cfg: Config) -> str:
+    """``train.precision`` checked against :data:`PRECISIONS` and the accelerator (fp16 AMP needs a GPU)."""
+    precision = str(cfg.train.precision).strip()
+    if precision not in PRECISIONS:
+        raise BevbenchError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}", field="train.precision")
+    if precision.startswith("16") and str(cfg.train.accelerator).strip() == "cpu":
+        raise BevbenchError(f"{precision} (float16) needs a GPU; on CPU use bf16-mixed or 32-true", field="train.precision")
+    return precision
+
+
+def _attach_run_file(run_file: Path) -> dict:
+    """DDP rank > 0: wait (bounded) for the ``run.json`` rank 0 writes when it creates the run, and read it."""
+    from bevbench.training.distributed import wait_for_file
+
+    fresh = lambda p: p.stat().st_mtime >= _STARTED - RUN_FILE_SLACK_S  # noqa: E731 (not a stale one)
+    wait_for_file(run_file, fresh, what="run.json", field="run name")
+    return json.loads(run_file.read_text())
 
 
 def _seed(cfg: Config) -> None:
@@ -132,13 +156,14 @@ def train(
     import lightning as L
     from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint, RichProgressBar
 
-    from bevbench.data.augment import distributed_rank
     from bevbench.data.datamodule import BevDataModule, camera_names
     from bevbench.training import tracking
+    from bevbench.training.distributed import end_process_group, global_rank
     from bevbench.training.callbacks import CheckpointArtifacts, OneCycleControl, PredictionFigures
     from bevbench.training.module import BevModule
 
     validate_names(cfg)
+    precision = validate_precision(cfg)
     data_dir = Path(data_dir)
     if not (data_dir / fmt.MANIFEST).is_file():
         raise BevbenchError("not a bevbench dataset (no dataset.json)", path=data_dir, field="--data")
@@ -148,7 +173,7 @@ def train(
     run_file = run_dir / RUN_FILE
     last = run_dir / LAST
     ckpt_path = None
-    rank = distributed_rank()
+    rank = global_rank()  # Lightning re-runs the command for the other DDP ranks: only rank 0 creates or writes
     if resume:
         if not run_file.is_file():
             raise BevbenchError(f"nothing to resume: no {RUN_FILE} (train it first without --resume)", path=run_dir, field="--resume")
@@ -160,9 +185,9 @@ def train(
         tracking_uri = tracking.resolve_tracking_uri(t.tracking_uri or state.get("tracking_uri"))
         run_id = state["run_id"]
         ckpt_path = str(last) if last.is_file() else None
-    elif rank > 0 and run_file.is_file():
-        # a DDP worker process re-running the launcher's command: attach to the run rank 0 has just created
-        state = json.loads(run_file.read_text())
+    elif rank > 0:
+        # a DDP worker process re-running the launcher's command: attach to the run rank 0 creates (never create)
+        state = _attach_run_file(run_file)
         tracking_uri, run_id = state["tracking_uri"], state["run_id"]
     else:
         if run_file.is_file():
@@ -182,7 +207,7 @@ def train(
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
     logger = tracking.make_logger(tracking_uri, t.experiment, run_name, tags=all_tags, run_id=run_id)
-    mlflow_client = logger.experiment
+    mlflow_client = logger.experiment  # a no-op stand-in on ranks > 0 (Lightning's rank_zero_experiment)
     if run_id is None:
         run_id = logger.run_id
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -216,7 +241,7 @@ def train(
         devices=_devices(t.devices),
         num_nodes=int(t.num_nodes),
         strategy=t.strategy,
-        precision=t.precision,
+        precision=precision,
         deterministic="warn" if t.deterministic else None,
         check_val_every_n_epoch=int(t.val_every),
         log_every_n_steps=int(t.log_every_n_steps),
@@ -235,7 +260,10 @@ def train(
         if trainer.is_global_zero and status == "FAILED":
             mlflow_client.set_terminated(run_id, "FAILED")
     seconds = time.perf_counter() - t0
-    mlflow_client.log_metric(run_id, "train_seconds", seconds, step=trainer.global_step)
+    # DDP: tear the group down on every rank, so rank 0 evaluates on one device and a sweep's next fit regroups
+    end_process_group()
+    if rank == 0:
+        mlflow_client.log_metric(run_id, "train_seconds", seconds, step=trainer.global_step)
     return {
         "run_id": run_id,
         "run_name": run_name,
