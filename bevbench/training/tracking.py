@@ -3,6 +3,11 @@
 Tracking URI, first that is set: ``train.tracking_uri`` (the CLI's ``--tracking-uri``), ``$MLFLOW_TRACKING_URI``,
 then ``sqlite:///<cwd>/mlflow.db`` (absolute). For a sqlite URI, a new experiment stores its artifacts in
 ``mlruns/`` beside the database file, whatever the working folder of later jobs.
+
+Several processes on one sqlite file (two sweeps, a sweep and a report): MLflow creates and migrates the schema
+of a new database when a process first opens it (alembic), and two processes doing that at once corrupt the
+migration. :func:`client` serialises that first open across processes with a file lock ``<db>.lock`` beside the
+database (``filelock``); after it, SQLite's own locking with MLflow's 20 s busy timeout serialises the writes.
 """
 from __future__ import annotations
 
@@ -25,6 +30,9 @@ MAX_PARAM_CHARS = 6000
 CONFIG_ARTIFACT = "config.json"
 #: Tag names every training run carries.
 RUN_TAGS = ("model", "loss", "cameras", "seed")
+#: How long a process waits for another one's creation of a sqlite store (seconds).
+STORE_LOCK_TIMEOUT_S = 300.0
+_OPENED: set[str] = set()  # sqlite URIs whose store this process has opened (under the lock)
 
 
 def default_tracking_uri() -> str:
@@ -46,18 +54,45 @@ def sqlite_path(uri: str) -> Path | None:
     return Path(uri[len(prefix):]) if uri.startswith(prefix) else None
 
 
+def store_lock(db: Path):
+    """The inter-process lock ``<db>.lock`` that serialises the creation/migration of a sqlite store."""
+    from filelock import FileLock
+
+    return FileLock(f"{db}.lock", timeout=STORE_LOCK_TIMEOUT_S)
+
+
 def client(tracking_uri: str):
-    """An ``MlflowClient`` for ``tracking_uri`` (the sqlite file's folder is created if needed)."""
+    """An ``MlflowClient`` for ``tracking_uri`` (the sqlite file's folder is created if needed).
+
+    The first client of a sqlite URI in a process opens (and on a new file creates and migrates) the store while
+    holding :func:`store_lock`; MLflow caches the store per URI, so later clients, Lightning's logger included,
+    reuse it without the lock.
+    """
+    from filelock import Timeout
     from mlflow.tracking import MlflowClient
 
     db = sqlite_path(tracking_uri)
-    if db is not None:
-        db.parent.mkdir(parents=True, exist_ok=True)
-    return MlflowClient(tracking_uri)
+    if db is None or tracking_uri in _OPENED:
+        return MlflowClient(tracking_uri)
+    db.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with store_lock(db):
+            mlflow_client = MlflowClient(tracking_uri)
+    except Timeout as exc:
+        raise BevbenchError(f"another process has held the store lock for {STORE_LOCK_TIMEOUT_S:.0f} s",
+                            path=f"{db}.lock", field="tracking_uri") from exc
+    _OPENED.add(tracking_uri)
+    return mlflow_client
 
 
 def ensure_experiment(mlflow_client, name: str, tracking_uri: str) -> str:
-    """Id of experiment ``name``, created if missing (artifacts beside a sqlite database)."""
+    """Id of experiment ``name``, created if missing (artifacts beside a sqlite database).
+
+    Safe when several processes or machines create it at the same moment: the loser of the race reads the
+    winner's experiment.
+    """
+    from mlflow.exceptions import MlflowException
+
     exp = mlflow_client.get_experiment_by_name(name)
     if exp is not None and exp.lifecycle_stage != "deleted":
         return exp.experiment_id
@@ -65,7 +100,13 @@ def ensure_experiment(mlflow_client, name: str, tracking_uri: str) -> str:
         raise BevbenchError(f"experiment {name!r} is deleted in {tracking_uri}; restore it or pick another", field="train.experiment")
     db = sqlite_path(tracking_uri)
     location = (db.parent / "mlruns").resolve().as_uri() if db is not None else None
-    return mlflow_client.create_experiment(name, artifact_location=location)
+    try:
+        return mlflow_client.create_experiment(name, artifact_location=location)
+    except MlflowException:  # created concurrently by another process or machine
+        exp = mlflow_client.get_experiment_by_name(name)
+        if exp is None or exp.lifecycle_stage == "deleted":
+            raise
+        return exp.experiment_id
 
 
 def get_run(mlflow_client, run_id: str, tracking_uri: str):
@@ -108,11 +149,15 @@ class BevMLFlowLogger(MLFlowLogger):
 def make_logger(
     tracking_uri: str, experiment: str, run_name: str, *, tags: dict[str, str] | None = None, run_id: str | None = None
 ) -> BevMLFlowLogger:
-    """A logger on a new run ``run_name`` (with ``tags``) in ``experiment``, or on the existing ``run_id``."""
+    """A logger on a new run ``run_name`` (with ``tags``) in ``experiment``, or on the existing ``run_id``.
+
+    With ``run_id`` nothing is created (the path of a DDP rank > 0 attaching to rank 0's run).
+    """
     mlflow_client = client(tracking_uri)
-    ensure_experiment(mlflow_client, experiment, tracking_uri)
     if run_id is not None:
         get_run(mlflow_client, run_id, tracking_uri)
+    else:
+        ensure_experiment(mlflow_client, experiment, tracking_uri)
     return BevMLFlowLogger(
         experiment_name=experiment, run_name=run_name, tracking_uri=tracking_uri, tags=dict(tags or {}), run_id=run_id
     )
