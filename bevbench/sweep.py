@@ -24,7 +24,11 @@ Resuming (the sweep can be SIGKILLed at any moment and the same command rerun):
 Distributed training (``--strategy ddp --devices N``, ``--num-nodes``): Lightning starts the other ranks by
 re-running the same command. Only global rank 0 reads or writes sweep state; it writes ``plan.json`` (the
 ordered list of trainings) before training and the other ranks follow that plan, calling ``train`` with the
-same arguments and never ``evaluate``. Multi-node runs therefore need ``train.runs_dir`` on a shared file system.
+same arguments and never ``evaluate`` (:mod:`bevbench.sweep_plan`). Multi-node runs therefore need
+``train.runs_dir`` on a shared file system.
+
+Several workers on one tracking server (or sqlite file), each with its own ``--only`` subset, share one parent
+run: :mod:`bevbench.sweep_tracking` elects exactly one parent per sweep key and sets its final status.
 """
 from __future__ import annotations
 
@@ -40,26 +44,22 @@ from typing import Any, Callable
 
 from bevbench.config import CAMERA_LAYOUTS, Config, apply_overrides
 from bevbench.errors import BevbenchError
+from bevbench.sweep_plan import PLAN_ENV, PLAN_FILE, follow_plan, write_plan
+from bevbench.sweep_tracking import (  # noqa: F401  (TAG_* re-exported: part of this module's API)
+    TAG_CHILD, TAG_KEY, TAG_PARENT, TAG_PROGRESS, TAG_STAGE, TAG_SWEEP, children_of, experiment_id,
+    find_or_create_parent, finish_parent, missing_splits, parent_params, search, stage,
+)
 
 #: Grid-entry shorthands -> dotted config keys.
 SHORTHANDS = {"model": "model.name", "cameras": "loader.cameras", "loss": "train.loss"}
 #: Dotted keys that do not change what a sweep computes (hardware, bookkeeping): left out of the sweep key.
 NON_IDENTITY_KEYS = frozenset(
     {
-        "train.accelerator", "train.devices", "train.num_nodes", "train.strategy", "train.tracking_uri",
-        "train.runs_dir", "train.experiment", "loader.workers", "sweep.dir", "sweep.grid", "sweep.seeds",
+        "train.accelerator", "train.devices", "train.num_nodes", "train.strategy", "train.precision",
+        "train.tracking_uri", "train.runs_dir", "train.experiment", "loader.workers", "sweep.dir", "sweep.grid", "sweep.seeds",
         "sweep.evaluate",
     }
 )
-TAG_SWEEP = "bevbench.sweep"
-TAG_KEY = "bevbench.sweep_key"
-TAG_CHILD = "bevbench.sweep.child"
-TAG_STAGE = "bevbench.sweep.stage"
-TAG_PROGRESS = "bevbench.sweep.progress"
-TAG_PARENT = "mlflow.parentRunId"
-PLAN_ENV = "BEVBENCH_SWEEP_INVOCATION"
-PLAN_WAIT_S = 600.0  # how long a non-zero rank waits for rank 0's plan.json
-
 TrainFn = Callable[..., dict]
 EvaluateFn = Callable[..., dict]
 
@@ -212,72 +212,6 @@ def resolve_tracking_uri(explicit: str | None, cfg: Config) -> str:
     return rule(explicit or cfg.train.tracking_uri or None)
 
 
-def _experiment_id(client, name: str, uri: str) -> str:
-    from mlflow.exceptions import MlflowException
-
-    from bevbench.training.tracking import ensure_experiment
-
-    try:
-        return ensure_experiment(client, name, uri)
-    except MlflowException:  # created concurrently by another process or machine
-        exp = client.get_experiment_by_name(name)
-        if exp is None:
-            raise
-        return exp.experiment_id
-
-
-def _search(client, exp_id: str, filter_string: str) -> list:
-    from mlflow.entities import ViewType
-
-    runs, token = [], None
-    while True:
-        page = client.search_runs(
-            [exp_id], filter_string, run_view_type=ViewType.ACTIVE_ONLY, max_results=1000,
-            order_by=["attributes.start_time ASC"], page_token=token,
-        )
-        runs.extend(page)
-        token = page.token
-        if not token:
-            return runs
-
-
-def _find_or_create_parent(client, exp_id: str, key: str, cfg: Config, data_dir: Path, overrides: dict) -> tuple[str, bool]:
-    """The parent run of sweep ``key`` (oldest if a race made several); ``(run_id, created)``."""
-    flt = f"tags.`{TAG_KEY}` = '{key}' and tags.`{TAG_SWEEP}` = '1'"
-    found = _search(client, exp_id, flt)
-    if found:
-        return found[0].info.run_id, False
-    run = client.create_run(
-        exp_id, run_name=f"sweep-{cfg.preset}", tags={TAG_SWEEP: "1", TAG_KEY: key, "preset": cfg.preset}
-    )
-    params = {
-        "preset": cfg.preset,
-        "grid": json.dumps(cfg.sweep.grid, sort_keys=True),
-        "seeds": json.dumps(cfg.sweep.seeds),
-        "evaluate": json.dumps(cfg.sweep.evaluate),
-        "data": str(data_dir),
-        "overrides": json.dumps({k: str(v) for k, v in sorted(overrides.items())}),
-        "sweep_key": key,
-    }
-    from mlflow.entities import Param
-
-    client.log_batch(run.info.run_id, params=[Param(k, v[:6000]) for k, v in params.items()])
-    found = _search(client, exp_id, flt)
-    if found and found[0].info.run_id != run.info.run_id:  # lost a creation race: keep the oldest
-        client.delete_run(run.info.run_id)
-        return found[0].info.run_id, False
-    return run.info.run_id, True
-
-
-def _stage(run) -> str:
-    return run.data.tags.get(TAG_STAGE, "")
-
-
-def _missing_splits(run, splits: list[tuple[str, str]]) -> list[tuple[str, str]]:
-    metrics = run.data.metrics
-    return [(n, s) for n, s in splits if not all(f"{n}/iou_{c}" in metrics for c in ("road", "lane", "route"))]
-
-
 # ----------------------------------------------------------------------------------------------- the runner
 @dataclass
 class _Action:
@@ -291,22 +225,19 @@ class _Action:
 
 
 def _rank() -> int:
-    """Global rank of this process under torch.distributed / Lightning / SLURM (0 when not distributed)."""
-    for var in ("RANK", "SLURM_PROCID"):
-        if os.environ.get(var, "").strip().isdigit():
-            return int(os.environ[var])
-    node = int(os.environ.get("NODE_RANK", os.environ.get("GROUP_RANK", "0")) or 0)
-    local = int(os.environ.get("LOCAL_RANK", "0") or 0)
-    return node * 1000 + local  # only zero vs non-zero matters here
+    """Global rank of this process (0 when not distributed; see :mod:`bevbench.training.distributed`)."""
+    from bevbench.training.distributed import global_rank
+
+    return global_rank()
 
 
-def _tags(child: Child, key: str, stage: str) -> dict[str, str]:
-    return {TAG_CHILD: child.key, TAG_KEY: key, TAG_STAGE: stage, "seed": str(child.seed), "bevbench.grid_entry": child.name}
+def _tags(child: Child, key: str, where: str) -> dict[str, str]:
+    return {TAG_CHILD: child.key, TAG_KEY: key, TAG_STAGE: where, "seed": str(child.seed), "bevbench.grid_entry": child.name}
 
 
 def _reconcile(client, exp_id: str, parent_id: str, children: list[Child], cfgs: list[Config], splits, key: str, console) -> list[_Action]:
     """Rank 0: compare each child with MLflow and its run folder; clean what cannot be resumed; decide the action."""
-    runs = _search(client, exp_id, f"tags.`{TAG_PARENT}` = '{parent_id}'")
+    runs = children_of(client, exp_id, parent_id)
     by_child: dict[str, list] = {}
     for run in runs:
         by_child.setdefault(run.data.tags.get(TAG_CHILD, ""), []).append(run)
@@ -316,7 +247,7 @@ def _reconcile(client, exp_id: str, parent_id: str, children: list[Child], cfgs:
         cands = by_child.get(child.key, [])
         run_dir = Path(ccfg.train.runs_dir) / child.name
         # several runs for one child (should not happen; e.g. a run deleted and restored): keep the most advanced
-        cands.sort(key=lambda r: (rank_stage.get(_stage(r), 0), r.info.start_time or 0), reverse=True)
+        cands.sort(key=lambda r: (rank_stage.get(stage(r), 0), r.info.start_time or 0), reverse=True)
         for dup in cands[1:]:
             console.print(f"[yellow]sweep: {child.key}: duplicate run {dup.info.run_id} deleted[/]")
             if dup.info.status == "RUNNING":
@@ -328,10 +259,10 @@ def _reconcile(client, exp_id: str, parent_id: str, children: list[Child], cfgs:
                 shutil.rmtree(run_dir)
             actions.append(_Action(child, ccfg, None, train=True, resume=False, evaluate=list(splits)))
             continue
-        stage, rid = _stage(run), run.info.run_id
-        if stage in ("done", "trained"):
-            missing = _missing_splits(run, splits)
-            if stage == "done" and not missing:
+        where, rid = stage(run), run.info.run_id
+        if where in ("done", "trained"):
+            missing = missing_splits(run, splits)
+            if where == "done" and not missing:
                 actions.append(_Action(child, ccfg, rid, train=False, resume=False, status="skipped"))
                 continue
             if run.info.status == "RUNNING":  # killed while evaluating
@@ -361,44 +292,9 @@ def _run_file_id(run_dir: Path) -> str | None:
         return None
 
 
-def _write_plan(path: Path, invocation: str, parent_id: str, actions: list[_Action]) -> None:
-    from bevbench.data.format import atomic_write_json
-
-    atomic_write_json(path, {
-        "invocation": invocation,
-        "created": time.time(),
-        "parent_run_id": parent_id,
-        "trainings": [
-            {"child": a.child.key, "run_name": a.child.name, "resume": a.resume, "config": a.cfg.to_dict()}
-            for a in actions if a.train
-        ],
-    })
-
-
-def _read_plan(path: Path, started: float) -> dict:
-    """Non-zero rank: wait (bounded) for rank 0's plan of this invocation."""
-    want = os.environ.get(PLAN_ENV)
-    deadline = time.monotonic() + PLAN_WAIT_S
-    while time.monotonic() < deadline:
-        try:
-            plan = json.loads(path.read_text())
-            if (want and plan.get("invocation") == want) or (not want and plan.get("created", 0) >= started - 120):
-                return plan
-        except (FileNotFoundError, json.JSONDecodeError):
-            pass
-        time.sleep(0.5)
-    raise BevbenchError(f"no sweep plan from rank 0 within {PLAN_WAIT_S:.0f} s (shared runs_dir?)", path=path)
-
-
-def _follow_plan(plan_path: Path, data_dir: Path, train_fn: TrainFn, started: float, key: str) -> dict:
-    plan = _read_plan(plan_path, started)
-    for item in plan["trainings"]:
-        ccfg = Config.from_dict(item["config"])
-        name, seed = item["child"].rsplit("/seed=", 1)
-        child = Child(GridEntry(name, {}), int(seed))
-        train_fn(ccfg, data_dir, run_name=item["run_name"], parent_run_id=plan["parent_run_id"],
-                 resume=item["resume"], tags=_tags(child, key, "training"))
-    return {"parent_run_id": plan["parent_run_id"], "sweep_key": key, "rank": _rank(), "children": []}
+def _plan_trainings(actions: list[_Action], key: str) -> list[dict[str, Any]]:
+    return [{"child": a.child.key, "run_name": a.child.name, "resume": a.resume, "tags": _tags(a.child, key, "training"),
+             "config": a.cfg.to_dict()} for a in actions if a.train]
 
 
 def _default_fns() -> tuple[TrainFn, EvaluateFn]:
@@ -444,22 +340,25 @@ def run_sweep(
     if train_fn is None or evaluate_fn is None:
         default_train, default_eval = _default_fns()
         train_fn, evaluate_fn = train_fn or default_train, evaluate_fn or default_eval
-    plan_path = sweep_dir / "plan.json"
+    plan_path = sweep_dir / PLAN_FILE
     if _rank() != 0:
-        return _follow_plan(plan_path, data_dir, train_fn, started, key)
+        plan = follow_plan(plan_path, data_dir, train_fn, started)
+        return {"parent_run_id": plan["parent_run_id"], "sweep_key": key, "rank": _rank(), "children": []}
 
-    from mlflow import MlflowClient
+    from bevbench.training.tracking import client as tracking_client
 
-    client = MlflowClient(uri)
-    exp_id = _experiment_id(client, cfg.train.experiment, uri)
-    parent_id, created = _find_or_create_parent(client, exp_id, key, cfg, data_dir, overrides)
+    client = tracking_client(uri)
+    exp_id = experiment_id(client, cfg.train.experiment, uri)
+    parent_id, created = find_or_create_parent(
+        client, exp_id, key, run_name=f"sweep-{cfg.preset}", tags={"preset": cfg.preset},
+        params=parent_params(cfg, data_dir, overrides, key))
     console.print(f"sweep {key} ({'new' if created else 'resumed'}): parent run {parent_id}, "
                   f"{len(children)} of {len(all_children)} children, tracking {uri}")
     client.update_run(parent_id, status="RUNNING")
     actions = _reconcile(client, exp_id, parent_id, children, cfgs, splits, key, console)
     invocation = uuid.uuid4().hex
     os.environ[PLAN_ENV] = invocation  # inherited by ranks Lightning starts
-    _write_plan(plan_path, invocation, parent_id, actions)
+    write_plan(plan_path, invocation, parent_id, _plan_trainings(actions, key))
 
     try:
         _execute(client, actions, data_dir, parent_id, key, uri, train_fn, evaluate_fn, console)
@@ -471,7 +370,7 @@ def run_sweep(
                 if run.info.status == "RUNNING":
                     client.set_terminated(action.run_id, status)
             elif action.status == "running":  # train created the run; find it by its tag
-                for run in _search(client, exp_id, f"tags.`{TAG_PARENT}` = '{parent_id}'"):
+                for run in children_of(client, exp_id, parent_id):
                     if run.data.tags.get(TAG_CHILD) == action.child.key and run.info.status == "RUNNING":
                         client.set_terminated(run.info.run_id, status)
         client.set_terminated(parent_id, status)
@@ -513,7 +412,7 @@ def _execute(client, actions, data_dir, parent_id, key, uri, train_fn, evaluate_
             progress.stop()
             evaluate_fn(action.run_id, data_dir, spec, tracking_uri=uri, split_name=split)
         run = client.get_run(action.run_id)
-        missing = _missing_splits(run, action.evaluate)
+        missing = missing_splits(run, action.evaluate)
         if missing:
             raise RuntimeError(f"evaluate() logged no {missing[0][0]}/iou_* metrics to run {action.run_id}")
         client.set_tag(action.run_id, TAG_STAGE, "done")
@@ -529,13 +428,9 @@ def _execute(client, actions, data_dir, parent_id, key, uri, train_fn, evaluate_
 def _finish(client, exp_id, parent_id, key, sweep_dir: Path, actions, all_children, splits, console) -> dict:
     from bevbench.data.format import atomic_write_json
 
-    runs = {r.data.tags.get(TAG_CHILD): r for r in _search(client, exp_id, f"tags.`{TAG_PARENT}` = '{parent_id}'")}
-    done = sum(1 for c in all_children if c.key in runs and _stage(runs[c.key]) == "done"
-               and not _missing_splits(runs[c.key], splits))
-    complete = done == len(all_children)
-    client.set_tag(parent_id, TAG_PROGRESS, f"{done}/{len(all_children)}")
     # complete: FINISHED; a subset (--only) finished: SCHEDULED (more children to run, none left running here)
-    client.set_terminated(parent_id, "FINISHED" if complete else "SCHEDULED")
+    done, runs = finish_parent(client, exp_id, parent_id, [c.key for c in all_children], splits)
+    complete = done == len(all_children)
     children = []
     for action in actions:
         run = runs.get(action.child.key)
