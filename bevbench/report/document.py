@@ -156,6 +156,9 @@ def report_md(result: ReportResult, ci_note: str) -> str:
         ]
         if "speed_accuracy.png" in names:
             parts += ["![speed against accuracy](speed_accuracy.png)", ""]
+    from bevbench.robustness.outputs import report_section
+
+    parts += report_section(result.out_dir)  # written by `bevbench robustness` into the same folder, if it ran
     if result.notes:
         parts += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
     return "\n".join(parts) + "\n"

@@ -4,7 +4,7 @@ already seen.
 Sensor failures and calibration errors leave most camera images of a frame unchanged (a crash blacks one
 camera, a yaw error changes only E), and every black image is the same. For a network that runs its backbone
 on each camera image separately (the CVT: ``backbone(images.flatten(0, 1))``), :class:`FeatureCache` wraps
-that backbone: each image of the batch is hashed (BLAKE2b of its bytes), the features of images already
+that backbone: each image of the batch is hashed (SHA-1 of its bytes), the features of images already
 seen are reused, and only the new ones go through the backbone, in one batch. The result is the same as
 running the backbone on every image (BatchNorm is in eval mode, so each image's features depend only on that
 image; the test compares both to float tolerance). The UNet stacks all cameras into one input and gets no
@@ -21,10 +21,14 @@ from torch import nn
 
 
 def image_key(x: torch.Tensor) -> bytes:
-    """Hash of one image tensor's values and shape (16 bytes)."""
-    arr = np.ascontiguousarray(x.detach().cpu().numpy())
-    h = hashlib.blake2b(arr.view(np.uint8).reshape(-1), digest_size=16)
-    h.update(str(tuple(arr.shape)).encode())
+    """Hash (SHA-1) of one image tensor's values, shape and memory layout; no copy for NCHW or NHWC memory."""
+    t = x.detach()
+    layout = "nchw"
+    if not t.is_contiguous():
+        hwc = t.permute(1, 2, 0)  # a channels_last image is contiguous in H, W, C order
+        t, layout = (hwc, "nhwc") if hwc.is_contiguous() else (t.contiguous(), "nchw")
+    h = hashlib.sha1(t.cpu().numpy().view(np.uint8).reshape(-1))
+    h.update(f"{tuple(x.shape)}{x.dtype}{layout}".encode())
     return h.digest()
 
 

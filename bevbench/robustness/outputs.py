@@ -290,7 +290,7 @@ def report_section(out_dir: str | Path) -> list[str]:
     if not path.is_file():
         return []
     meta = json.loads(path.read_text())
-    summ = {m: {k: (math.nan if v is None else v) for k, v in s.items()} for m, s in meta["summary"].items()}
+    summ = {m: {k: (math.nan if v is None else v) for k, v in meta["summary"][m].items()} for m in meta["models"]}
     rt = meta.get("runtime", {})
     return [START, "## Robustness", "",
             f"Every model under {len(meta['corruptions'])} test-time corruptions at severities "

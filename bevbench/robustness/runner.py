@@ -218,61 +218,42 @@ def plan(models: list[LoadedModel], sel: cat.Selection) -> tuple[list[Pass], dic
 
 
 # ----------------------------------------------------------------------------------------------- main
-def run_robustness(
+def evaluate_models(
+    models: list[LoadedModel],
+    data: str | Path,
     town: str,
+    sel: cat.Selection,
     *,
-    sweep_id: str | None = None,
-    selection: cat.Selection | None = None,
     frames: int = 0,
-    out: str | Path | None = None,
-    data_dir: str | Path | None = None,
-    tracking_uri: str | None = None,
     seed: int = 0,
     batch_size: int = 8,
     workers: int = 2,
-    threads: int = 0,
-    log_to_mlflow: bool = True,
     progress: bool = False,
-) -> RobustnessResult:
-    """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
-    (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
-    ``log_to_mlflow`` is False, log ``{town}-robust/...`` metrics on each child and the files on the parent.
-    ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default)."""
+) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
+    """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``.
+
+    Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
+    """
     from rich.progress import Progress
 
     from bevbench.config import parse_route_list
     from bevbench.data.datamodule import BevDataModule
     from bevbench.data.dataset import finalize_batch
-    from bevbench.report.build import find_data_dir
-    from bevbench.report.data import load_sweep
-    from bevbench.robustness import outputs
     from bevbench.training.metrics import BevIoU
     from bevbench.training.run import routes_for
 
-    sel = selection or cat.make_selection()
     if frames < 0:
         raise BevbenchError(f"must be >= 0, got {frames}", field="--frames")
     if batch_size <= 0 or workers < 0:
         raise BevbenchError(f"batch size must be > 0 and workers >= 0, got {batch_size}, {workers}", field="--batch-size/--workers")
-    if threads < 0:
-        raise BevbenchError(f"must be >= 0, got {threads}", field="--threads")
-    if threads:
-        torch.set_num_threads(int(threads))
-    sweep = load_sweep(sweep_id, tracking_uri)
-    data = find_data_dir(sweep, data_dir)
-    if data is None:
-        raise BevbenchError("no dataset folder given or recorded on the sweep", field="--data")
-    spec = routes_for(data, town)
-    first = parse_route_list(spec)[0]
-    calib_path = fmt.route_dir(data, *first) / fmt.CALIBRATION
-    rig = list(fmt.read_calibration(fmt.route_dir(data, *first)))
-    if sel.camera is not None and sel.camera not in rig:
-        raise BevbenchError(f"unknown camera {sel.camera!r}; the rig has: {', '.join(rig)}", path=calib_path, field="--camera")
-
-    notes: list[str] = []
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    models = load_models(sweep, Path(tempfile.mkdtemp(prefix="bevbench-robust-")), notes)
+    spec = routes_for(data, town)
+    first = fmt.route_dir(data, *parse_route_list(spec)[0])
+    rig = list(fmt.read_calibration(first))
+    if sel.camera is not None and sel.camera not in rig:
+        raise BevbenchError(f"unknown camera {sel.camera!r}; the rig has: {', '.join(rig)}", path=first / fmt.CALIBRATION, field="--camera")
+    notes: list[str] = []
     cams = [c for c in rig if any(c in m.cameras for m in models)]
     for m in models:
         m.index = [cams.index(c) for c in m.cameras]
@@ -281,12 +262,11 @@ def run_robustness(
     cfg.loader.skip_bad = False
     base = BevDataModule(cfg, data).split_dataset(spec, field="--town")
     subset = frame_subset(len(base), int(frames))
-    ids = _frame_ids(base)
-    ids = [ids[i] for i in subset]
+    all_ids = _frame_ids(base)
+    ids = [all_ids[i] for i in subset]
 
     # probe each model on one batch, then plan the passes and instances
-    sample = _collate([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]])
-    sample = finalize_batch(sample)
+    sample = finalize_batch(_collate([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]]))
     for m in models:
         probe(m, sample)
         m.cache = attach(m.module.net)
@@ -297,10 +277,11 @@ def run_robustness(
             raise BevbenchError("not a bevbench dataset (no dataset.json)", path=folder, field=f"--scene {name}")
         ds = BevDataModule(cfg, folder).split_dataset(spec, field=f"--scene {name}")
         sids = _frame_ids(ds)
-        if len(sids) != len(_frame_ids(base)) or [sids[i] for i in subset] != ids:
+        if len(sids) != len(all_ids) or [sids[i] for i in subset] != ids:
             raise BevbenchError(f"its {town} frames differ from those of {data} (render it with the same preset, "
                                 "routes and frame counts)", path=folder, field=f"--scene {name}")
         bases.append(torch.utils.data.Subset(ds, subset.tolist()))
+    setup_s = time.perf_counter() - t_wall
 
     dataset = PassDataset(bases, passes, cams, seed)
     n = len(subset)
@@ -367,6 +348,7 @@ def run_robustness(
     cpu_children = (kids1.ru_utime + kids1.ru_stime) - (kids0.ru_utime + kids0.ru_stime)
     runtime = {
         "wall_s": time.perf_counter() - t_wall,
+        "setup_s": setup_s,
         "cpu_s": time.process_time() - t_cpu + cpu_children,
         "cpu_main_s": time.process_time() - t_cpu,
         "cpu_workers_s": cpu_children,
@@ -377,8 +359,56 @@ def run_robustness(
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
         "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
     }
+    return pd.DataFrame(rows), runtime, notes, n
+
+
+def run_robustness(
+    town: str,
+    *,
+    sweep_id: str | None = None,
+    selection: cat.Selection | None = None,
+    frames: int = 0,
+    out: str | Path | None = None,
+    data_dir: str | Path | None = None,
+    tracking_uri: str | None = None,
+    seed: int = 0,
+    batch_size: int = 8,
+    workers: int = 2,
+    threads: int = 0,
+    log_to_mlflow: bool = True,
+    progress: bool = False,
+) -> RobustnessResult:
+    """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
+    (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
+    ``log_to_mlflow`` is False, log ``{town}-robust/...`` metrics on each child and the files on the parent.
+    ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default)."""
+    from bevbench.report.build import find_data_dir
+    from bevbench.report.data import load_sweep
+    from bevbench.robustness import outputs
+    from bevbench.training.run import routes_for
+
+    sel = selection or cat.make_selection()
+    if threads < 0:
+        raise BevbenchError(f"must be >= 0, got {threads}", field="--threads")
+    if threads:
+        torch.set_num_threads(int(threads))
+    t0, c0 = time.perf_counter(), time.process_time()
+    sweep = load_sweep(sweep_id, tracking_uri)
+    data = find_data_dir(sweep, data_dir)
+    if data is None:
+        raise BevbenchError("no dataset folder given or recorded on the sweep", field="--data")
+    routes_for(data, town)  # an unknown town fails before the models are loaded
+    notes: list[str] = []
+    models = load_models(sweep, Path(tempfile.mkdtemp(prefix="bevbench-robust-")), notes)
+    load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
+    rows, runtime, more, n = evaluate_models(models, data, town, sel, frames=frames, seed=seed, batch_size=batch_size,
+                                             workers=workers, progress=progress)
+    runtime["load_s"] = load_s
+    runtime["wall_s"] += load_s
+    runtime["cpu_s"] += load_cpu
+    runtime["cpu_main_s"] += load_cpu
     out_dir = Path(out) if out else Path("reports") / sweep.parent_id / town
-    result = RobustnessResult(sweep, town, out_dir, pd.DataFrame(rows), n, sel, runtime, [m.label for m in models], notes, seed=int(seed))
+    result = RobustnessResult(sweep, town, out_dir, rows, n, sel, runtime, [m.label for m in models], notes + more, seed=int(seed))
     outputs.write_outputs(result)
     if log_to_mlflow:
         outputs.log_to_mlflow(result)

@@ -1,0 +1,114 @@
+"""Runtime of the robustness benchmark: the whole catalogue for the six models of a sweep on 2 CPU cores.
+
+    python benchmarks/robustness.py [--preset quick] [--frames 24] [--project-frames 300] \\
+        [--workers 2] [--threads 0] [--corruptions NAME ...] --out reports/benchmarks/robustness.json
+
+The six study models of the preset (``sweep.grid``: CVT 3/4 cameras and UNet 4 cameras, focal and L1) are built
+with random weights: the cost of a forward pass does not depend on the weights, so this measures what a
+trained sweep costs without training one. They run over a synthetic Town02 (2 routes, ``--frames`` frames in
+all, the preset's rig at 256 x 144 and its BEV grid; realistic noise JPEGs) through the same
+:func:`bevbench.robustness.runner.evaluate_models` as ``bevbench robustness`` (one loader pass per image
+corruption and severity, corruptions in the workers, feature cache for the CVT).
+
+JSON keys: ``wall_s`` and ``cpu_s`` (main process + loader workers) of the run, ``setup_s`` (dataset, probes),
+``per_frame_wall_s`` = (wall - setup) / frames, ``projected_wall_s`` = setup + per-frame x ``--project-frames``
+(+ checkpoint loading, not measured here: about 1 s per model), ``target_s`` (900: the issue's 15 minutes) and
+``meets_target``; ``passes`` (model seconds per pass), ``forward_calls``, ``backbone_cache`` hit counts, the
+machine (cores, load average before and after: other processes make the figures pessimistic).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--frames", type=int, default=24, help="frames evaluated (over 2 synthetic routes)")
+    ap.add_argument("--project-frames", type=int, default=300, help="frames per split the projection is for")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--corruptions", nargs="+", default=None)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from bevbench.config import resolve
+    from bevbench.data.datamodule import camera_names
+    from bevbench.data.synthetic import write_synthetic_dataset
+    from bevbench.robustness.catalogue import make_selection
+    from bevbench.robustness.runner import LoadedModel, evaluate_models
+    from bevbench.training.module import BevModule
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = resolve(args.preset)
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="bevbench-robust-bench-") as tmp:
+        per_route = math.ceil(args.frames / 2)
+        data = write_synthetic_dataset(Path(tmp) / "data", [("Town02", 0), ("Town02", 1)], per_route, rig=base.rig, bev=base.bev)
+        models = []
+        t0 = time.perf_counter()
+        for entry in base.sweep.grid:
+            cfg = resolve(args.preset, {"model.name": entry["model"], "loader.cameras": entry["cameras"], "train.loss": entry["loss"]})
+            torch.manual_seed(0)
+            module = BevModule(cfg.to_dict()).eval()
+            label = f"{entry['model']}-{entry['loss']}-{entry['cameras']}cam"
+            models.append(LoadedModel(label, label, module, camera_names(cfg.loader), float(module.threshold)))
+        build_s = time.perf_counter() - t0
+        sel = make_selection(args.corruptions)
+        rows, rt, notes, n = evaluate_models(models, data, "Town02", sel, frames=args.frames, workers=args.workers,
+                                             batch_size=args.batch_size)
+    per_frame = (rt["wall_s"] - rt["setup_s"]) / n
+    projected = rt["setup_s"] + per_frame * args.project_frames
+    out = {
+        "preset": args.preset,
+        "frames": n,
+        "models": [m.label for m in models],
+        "corruptions": sel.corruptions,
+        "severities": sel.severities,
+        "evaluations": int(len(rows)),
+        "applicable_evaluations": int(rows["applicable"].sum()),
+        "wall_s": round(rt["wall_s"], 2),
+        "cpu_s": round(rt["cpu_s"], 2),
+        "cpu_main_s": round(rt["cpu_main_s"], 2),
+        "cpu_workers_s": round(rt["cpu_workers_s"], 2),
+        "setup_s": round(rt["setup_s"], 2),
+        "model_build_s": round(build_s, 2),
+        "per_frame_wall_s": round(per_frame, 3),
+        "per_frame_cpu_s": round((rt["cpu_s"]) / n, 3),
+        "project_frames": args.project_frames,
+        "projected_wall_s": round(projected, 1),
+        "projected_cpu_s": round(rt["cpu_s"] / n * args.project_frames, 1),
+        "target_s": 900,
+        "meets_target": bool(projected <= 900),
+        "forward_calls": rt["forward_calls"],
+        "backbone_cache": rt["backbone_cache"],
+        "passes": rt["passes"],
+        "workers": args.workers,
+        "batch_size": args.batch_size,
+        "torch_threads": torch.get_num_threads(),
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.machine(), "torch": torch.__version__,
+                    "load_avg_1min_before": round(load_before, 2), "load_avg_1min_after": round(os.getloadavg()[0], 2)},
+        "notes": notes,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
+    print(json.dumps({k: out[k] for k in ("frames", "wall_s", "cpu_s", "per_frame_wall_s", "projected_wall_s", "meets_target")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""End to end: ``bevbench robustness`` on the real smoke sweep of the test session (tests/conftest.py)."""
+from __future__ import annotations
+
+import json
+
+import mlflow
+import pandas as pd
+import pytest
+
+from bevbench.cli import main
+from bevbench.report.figures import png_is_nonblank
+from bevbench.report.tables import MODEL_ORDER
+from bevbench.robustness import outputs
+
+CORRUPTIONS = ["camera-crash", "frame-lost", "camera-removed", "extrinsic-yaw", "fog", "jpeg"]
+
+
+@pytest.fixture(scope="module")
+def robust(smoke_sweep, tmp_path_factory):
+    out = tmp_path_factory.mktemp("robust") / "Town02"
+    argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(out), "--frames", "6",
+            "--corruptions", *CORRUPTIONS, "--severities", "1", "3", "--workers", "1", "--threads", "1"]
+    assert main(argv) == 0
+    return out
+
+
+def test_writes_every_file(robust):
+    for name in outputs.FILES:
+        assert (robust / name).is_file() and (robust / name).stat().st_size > 0, name
+    assert png_is_nonblank(robust / "robustness.png")
+    md = (robust / "robustness.md").read_text()
+    assert "## Summary" in md and "mRR" in md and all(m in md for m in MODEL_ORDER)
+    assert r"\toprule" in (robust / "robustness.tex").read_text()
+    js = json.loads((robust / "robustness.json").read_text())
+    assert js["frames"] == 6 and js["corruptions"] == CORRUPTIONS and js["severities"] == [1, 3]
+    assert set(js["summary"]) == set(MODEL_ORDER)
+    assert js["runtime"]["wall_s"] > 0 and js["runtime"]["cpu_s"] > 0
+
+
+def test_cvt_runs_with_a_camera_removed_and_unet_rows_say_not_applicable(robust):
+    df = pd.read_csv(robust / "robustness.csv")
+    agg = df[df["variant"] == "all"].set_index(["model", "corruption", "severity"])
+    for m in ("cvt-l1-4cam", "cvt-focal-3cam"):
+        row = agg.loc[(m, "camera-removed", 1)]
+        assert bool(row["applicable"]) and pd.notna(row["iou_lane"])
+    assert int(agg.loc[("cvt-l1-4cam", "camera-removed", 1), "variants"]) == 4  # each camera in turn
+    assert not bool(agg.loc[("cvt-focal-3cam", "camera-removed", 3), "applicable"])  # would leave no camera
+    for m in ("unet-focal-4cam", "unet-l1-4cam"):
+        row = agg.loc[(m, "camera-removed", 1)]
+        assert not bool(row["applicable"]) and pd.isna(row["iou_road"]) and "fixed order" in row["note"]
+        yaw, clean = agg.loc[(m, "extrinsic-yaw", 3)], agg.loc[(m, "clean", 0)]
+        assert yaw["iou_road"] == clean["iou_road"] and "does not depend on K and E" in yaw["note"]
+    md = (robust / "robustness.md").read_text()
+    assert "n/a" in md
+
+
+def test_metrics_on_children_and_files_on_parent(robust, smoke_sweep):
+    client = mlflow.MlflowClient(smoke_sweep["uri"])
+    children = client.search_runs([client.get_run(smoke_sweep["parent"]).info.experiment_id],
+                                  f"tags.mlflow.parentRunId = '{smoke_sweep['parent']}'")
+    by_name = {r.info.run_name: r.data.metrics for r in children}
+    cvt, unet = by_name["cvt-l1-4cam"], by_name["unet-l1-4cam"]
+    for key in ("Town02-robust/clean/iou_road", "Town02-robust/camera-crash-1/iou_lane", "Town02-robust/fog-3/iou_route",
+                "Town02-robust/camera-removed-1/iou_road"):
+        assert key in cvt, key
+    assert "Town02-robust/fog-1/iou_road" in unet and "Town02-robust/camera-removed-1/iou_road" not in unet
+    arts = {a.path for a in client.list_artifacts(smoke_sweep["parent"], "report/Town02")}
+    assert {f"report/Town02/{n}" for n in outputs.FILES} <= arts
+
+
+def test_report_md_gains_a_robustness_section(robust):
+    report = robust / "report.md"
+    report.write_text("# bevbench report: Town02\n\nbody\n\n## Notes\n\n- a note\n")
+    assert outputs.update_report_md(robust) and outputs.update_report_md(robust)  # twice: replaced, not repeated
+    text = report.read_text()
+    assert text.count("## Robustness") == 1 and text.index("## Robustness") < text.index("## Notes")
+    assert "robustness.png" in text and "cvt-l1-4cam" in text
+    from types import SimpleNamespace
+
+    from bevbench.report.build import ReportResult
+    from bevbench.report.document import report_md
+
+    iou = pd.DataFrame({"Road": [0.5], "Trajectory": [0.4], "Lane": [0.2]}, index=["cvt-l1-4cam"])
+    result = ReportResult(out_dir=robust, sweep=SimpleNamespace(parent_name="s", parent_id="p", uri="u"), town="Town02", tables={"iou": iou})
+    built = report_md(result, "one seed")  # what `bevbench report` writes into the same folder
+    assert built.count("## Robustness") == 1
+    assert built.index("cvt-focal-3cam | ") < built.index("unet-l1-4cam | ")  # paper order
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--corruptions", "haze"], "unknown corruption 'haze'"),
+    (["--severities", "4"], "severity 4 out of range"),
+    (["--camera", "roof"], "unknown camera 'roof'"),
+    (["--scene", "night=/no/such/dir"], "not a bevbench dataset"),
+])
+def test_bad_input_is_one_line_and_exit_2(extra, needle, smoke_sweep, tmp_path, capsys):
+    argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(tmp_path), "--no-log",
+            "--corruptions", "camera-crash", "--frames", "2", "--workers", "0"]
+    if extra[0] == "--corruptions":
+        argv = argv[: argv.index("--corruptions")] + argv[argv.index("--corruptions") + 2:]
+    assert main(argv + extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1, err
+
+
+def test_sweep_without_checkpoints_is_one_line_and_exit_2(smoke_sweep, tmp_path, monkeypatch, capsys):
+    uri = f"sqlite:///{tmp_path / 'empty.db'}"
+    client = mlflow.MlflowClient(uri)
+    exp = client.create_experiment("bevbench")
+    parent = client.create_run(exp, tags={"bevbench.sweep": "1", "mlflow.runName": "sweep-empty"})
+    client.create_run(exp, tags={"mlflow.parentRunId": parent.info.run_id, "mlflow.runName": "cvt-l1-4cam", "model": "cvt"})
+    monkeypatch.chdir(tmp_path)
+    argv = ["robustness", "--town", "Town02", "--tracking-uri", uri, "--data", str(smoke_sweep["data"]), "--no-log"]
+    assert main(argv) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]  # (MLflow logs creating the new store)
+    assert len(lines) == 1 and lines[0].startswith("bevbench robustness: error: --sweep: ")
+    assert "no checkpoint for any child (cvt-l1-4cam)" in lines[0] and parent.info.run_id in lines[0]
