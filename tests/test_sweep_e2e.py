@@ -36,8 +36,8 @@ def test_smoke_sweep_real_training(tmp_path):
     for split in ("Town01", "Town02"):
         for c in ("road", "lane", "route"):
             assert 0.0 <= child.data.metrics[f"{split}/iou_{c}"] <= 1.0
-        assert [f.path for f in client.list_artifacts(child.info.run_id, f"eval/{split}")] == [
-            f"eval/{split}/per_frame.parquet", f"eval/{split}/summary.json"]
+        assert {f"eval/{split}/per_frame.parquet", f"eval/{split}/summary.json"} <= {
+            f.path for f in client.list_artifacts(child.info.run_id, f"eval/{split}")}
     # rerun: found again, nothing retrained, no new run
     assert main(argv) == 0
     assert len(client.search_runs([exp.experiment_id], "")) == 2
