@@ -38,10 +38,12 @@ THRESHOLD_PARAMS = tuple(f"eval.threshold_{c}" for c in fmt.CHANNELS)
 BEST, LAST = "best.ckpt", "last.ckpt"
 #: Config keys that may differ between a run and its resume (hardware and tracking only).
 RESUME_FREE_KEYS = ("train.accelerator", "train.devices", "train.num_nodes", "train.strategy", "train.tracking_uri", "loader.workers")
-#: ``train.precision`` values passed to Lightning's Trainer (see docs/training.md for which GPU takes which).
+#: ``train.precision`` values passed to Lightning's Trainer (docs/sweep.md: which GPU takes which).
 PRECISIONS = ("32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true")
 #: How much older than this process a ``run.json`` may be for a DDP rank > 0 to attach to it (seconds).
 RUN_FILE_SLACK_S = 120.0
+#: How long a DDP rank > 0 waits for rank 0's ``run.json`` (in a sweep rank 0 first evaluates the previous child).
+RUN_FILE_WAIT_S = 3600.0
 _STARTED = time.time()
 
 
@@ -102,7 +104,7 @@ def _attach_run_file(run_file: Path) -> dict:
     from bevbench.training.distributed import wait_for_file
 
     fresh = lambda p: p.stat().st_mtime >= _STARTED - RUN_FILE_SLACK_S  # noqa: E731 (not a stale one)
-    wait_for_file(run_file, fresh, what="run.json", field="run name")
+    wait_for_file(run_file, fresh, timeout_s=RUN_FILE_WAIT_S, what="run.json", field="run name")
     return json.loads(run_file.read_text())
 
 
