@@ -1,7 +1,7 @@
 """Runtime of the robustness benchmark: the whole catalogue for the six models of a sweep on 2 CPU cores.
 
-    python benchmarks/robustness.py [--preset quick] [--frames 24] [--project-frames 300] \\
-        [--workers 2] [--threads 0] [--corruptions NAME ...] --out reports/benchmarks/robustness.json
+    python benchmarks/robustness.py [--preset quick] [--frames 16] [--project-frames 300] \\
+        [--workers 2] [--threads 1] [--corruptions NAME ...] --out reports/benchmarks/robustness.json
 
 The six study models of the preset (``sweep.grid``: CVT 3/4 cameras and UNet 4 cameras, focal and L1) are built
 with random weights: the cost of a forward pass does not depend on the weights, so this measures what a
@@ -34,10 +34,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="quick")
-    ap.add_argument("--frames", type=int, default=24, help="frames evaluated (over 2 synthetic routes)")
+    ap.add_argument("--frames", type=int, default=16, help="frames evaluated (over 2 synthetic routes)")
     ap.add_argument("--project-frames", type=int, default=300, help="frames per split the projection is for")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as the command; 0: torch's default)")
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--corruptions", nargs="+", default=None)
     ap.add_argument("--out", required=True)

@@ -27,7 +27,8 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw of the corruptions (default 0)")
     p.add_argument("--batch-size", type=int, default=8, help="frames per batch (default 8)")
     p.add_argument("--workers", type=int, default=2, help="loader worker processes applying the image corruptions (default 2)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads of the main process (default: torch's; 1 is faster on a busy 2-core machine)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the main process (default 1: on a busy 2-core machine "
+                   "2 threads cost 4-7x the CPU time in OpenMP spin-waits; 0 = torch's default)")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
     p.add_argument("--no-log", action="store_true", help="log nothing to MLflow (no metrics on the children, no files on the parent)")
     p.set_defaults(func=run)

@@ -83,11 +83,14 @@ class RobustnessResult:
     notes: list[str] = field(default_factory=list)
     files: list[Path] = field(default_factory=list)
     seed: int = 0
+    aggregate: pd.DataFrame | None = None  # set by outputs.write_outputs: one row per model, corruption, severity
+    summary: dict[str, dict[str, Any]] = field(default_factory=dict)  # per model: clean IoU, mRR, worst corruption
 
 
 # ----------------------------------------------------------------------------------------------- loading
 def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
-    """Every child with a checkpoint, loaded once (eval mode); none at all is a :class:`BevbenchError`."""
+    """Every child with a checkpoint, loaded once (eval mode), in the paper's model order then by seed; none at
+    all is a :class:`BevbenchError`."""
     from bevbench.data.datamodule import camera_names
     from bevbench.report import tables as T
     try:
@@ -98,14 +101,15 @@ def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
 
     out, missing = [], []
     for label in T.order_models(sweep.runs["label"]):
-        run = sweep.runs[sweep.runs["label"] == label].sort_values("seed").iloc[0]
-        ckpt = find_checkpoint(sweep, run, cache_dir)
-        if ckpt is None:
-            missing.append(label)
-            continue
-        module = load_checkpoint(ckpt).eval()
-        cams = camera_names(module.cfg.loader)
-        out.append(LoadedModel(label, str(run["run_id"]), module, cams, float(module.threshold)))
+        runs = sweep.runs[sweep.runs["label"] == label].sort_values("seed")
+        for _, run in runs.iterrows():  # every child: one per seed (named <label>-s<seed> when there are several)
+            name = label if len(runs) == 1 else f"{label}-s{int(run['seed'])}"
+            ckpt = find_checkpoint(sweep, run, cache_dir)
+            if ckpt is None:
+                missing.append(name)
+                continue
+            module = load_checkpoint(ckpt).eval()
+            out.append(LoadedModel(name, str(run["run_id"]), module, camera_names(module.cfg.loader), float(module.threshold)))
     if not out:
         raise BevbenchError(f"sweep {sweep.parent_id} has no checkpoint for any child ({', '.join(missing)}): "
                             "nothing to evaluate (artifact checkpoints/best.ckpt or best.ckpt in the run folder)", field="--sweep")
