@@ -29,10 +29,10 @@ def test_focal_positives_normalisation_matches_torchvision():
 def test_focal_mean_normalisation_and_empty_channel_is_finite():
     logits, target = _data(1)
     target[:, 1] = 0  # no lane pixels at all in the batch
-    _, per_mean = FocalLoss(norm="mean")(logits, target)
+    _, per_mean = FocalLoss(alpha=0.25, norm="mean")(logits, target)
     ref = sigmoid_focal_loss(logits, target, alpha=0.25, gamma=2.0, reduction="none").mean(dim=(0, 2, 3))
     assert torch.allclose(per_mean, ref, rtol=1e-5)
-    _, per_pos = FocalLoss(norm="positives")(logits, target)
+    _, per_pos = FocalLoss(alpha=0.25, norm="positives")(logits, target)
     assert torch.isfinite(per_pos).all()
     # an empty channel is divided by 1 (its summed loss), not by 0
     ref_lane = sigmoid_focal_loss(logits[:, 1], target[:, 1], alpha=0.25, gamma=2.0, reduction="sum")
@@ -91,3 +91,34 @@ def test_build_loss_from_config_and_errors():
         build_loss(resolve("smoke", {"train.focal_norm": "median"}).train)
     with pytest.raises(ValueError):
         L1Loss()(torch.zeros(1, 3, 4, 4), torch.zeros(1, 3, 4, 5))
+
+
+def test_default_focal_is_the_official_cvt_unweighted_one():
+    logits, target = _data(3)
+    _, per = build_loss(resolve("paper").train)(logits, target)
+    ref = sigmoid_focal_loss(logits, target, alpha=-1.0, gamma=2.0, reduction="none").sum(dim=(0, 2, 3)) / target.sum(dim=(0, 2, 3))
+    assert torch.allclose(per, ref, rtol=1e-5)
+
+
+@pytest.mark.parametrize("loss", ["focal", "l1"])
+def test_positive_weights_scale_only_the_positive_pixels(loss):
+    logits, target = _data(4)
+    cfg = resolve("paper", {"train.loss": loss})
+    _, base = build_loss(cfg.train)(logits, target)
+    _, weighted = build_loss(resolve("paper", {"train.loss": loss, "train.pos_weights": "1,3,1"}).train)(logits, target)
+    assert torch.allclose(weighted[[0, 2]], base[[0, 2]])  # other channels untouched
+    # lane: the positives' share counted three times
+    if loss == "l1":
+        pos_part = base[1] - (torch.sigmoid(logits[:, 1]) * (1 - target[:, 1])).mean()
+        assert torch.allclose(weighted[1], base[1] + 2 * pos_part, rtol=1e-5)
+    else:
+        assert weighted[1] > base[1]
+    # L1 optimum moves to a 1 / (1 + w) posterior: a pixel positive one time in three is predicted positive
+    if loss == "l1":
+        q = torch.linspace(-6, 6, 241)
+        y = torch.tensor([1.0, 0.0, 0.0])
+        w = torch.tensor([3.0, 1.0, 1.0])
+        risk = ((torch.sigmoid(q)[:, None] - y[None]).abs() * w[None]).sum(1)
+        assert torch.sigmoid(q[risk.argmin()]) > 0.5
+    with pytest.raises(BevbenchError, match="pos_weights"):
+        build_loss(resolve("paper", {"train.pos_weights": "1,0,1"}).train)

@@ -15,6 +15,12 @@ Normalisation of the focal loss (``train.focal_norm``; see docs/training.md):
 * ``"mean"``: per channel mean over all pixels (the official CVT code's reduction).
 
 The L1 loss is the per-channel mean of ``|sigmoid(logits) - target|`` over pixels (the paper's L1 baseline).
+
+Positive weights (``train.pos_weights``, one per channel, default 1 = the study's unweighted losses) multiply
+the loss of a channel's *positive* pixels, like ``BCEWithLogitsLoss(pos_weight=...)``: a weight ``w`` moves the
+loss's optimum from predicting a pixel positive at a 50 % posterior to ``1 / (1 + w)`` (for L1 on
+probabilities exactly; for the focal loss approximately), i.e. it trades lane precision for recall at the fixed
+0.5 threshold. The ``quick`` CPU preset uses it for lanes (docs/training.md says why and what it costs).
 """
 from __future__ import annotations
 
@@ -33,25 +39,37 @@ FOCAL_NORMS = ("positives", "mean")
 NUM_CHANNELS = 3
 
 
-def _check_weights(weights, n: int = NUM_CHANNELS) -> list[float]:
+def _check_weights(weights, n: int = NUM_CHANNELS, field: str = "train.channel_weights") -> list[float]:
     try:
         w = [float(v) for v in weights]
     except (TypeError, ValueError) as exc:
-        raise BevbenchError(f"expected {n} numbers, got {weights!r}", field="train.channel_weights") from exc
+        raise BevbenchError(f"expected {n} numbers, got {weights!r}", field=field) from exc
     if len(w) != n:
-        raise BevbenchError(f"expected {n} weights (road, lane, route), got {len(w)}", field="train.channel_weights")
+        raise BevbenchError(f"expected {n} weights (road, lane, route), got {len(w)}", field=field)
     if any(not math.isfinite(v) or v < 0 for v in w) or sum(w) <= 0:
-        raise BevbenchError(f"weights must be finite, >= 0 and not all 0, got {w}", field="train.channel_weights")
+        raise BevbenchError(f"weights must be finite, >= 0 and not all 0, got {w}", field=field)
     return w
 
 
 class BevLoss(nn.Module):
-    """Base class: per-channel loss ``[3]`` combined with channel weights into one scalar."""
+    """Base class: per-channel loss ``[3]`` combined with channel weights into one scalar; ``pos_weights`` [3]
+    scale each channel's positive pixels (module docstring)."""
 
-    def __init__(self, channel_weights=(1.0, 1.0, 1.0)):
+    def __init__(self, channel_weights=(1.0, 1.0, 1.0), pos_weights=(1.0, 1.0, 1.0)):
         super().__init__()
         w = torch.tensor(_check_weights(channel_weights), dtype=torch.float32)
         self.register_buffer("weights", w / w.sum(), persistent=False)
+        pw = _check_weights(pos_weights, field="train.pos_weights")
+        if any(v <= 0 for v in pw):
+            raise BevbenchError(f"positive weights must be > 0, got {pw}", field="train.pos_weights")
+        self.register_buffer("pos_weights", torch.tensor(pw, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)  # [1,C,1,1]
+        self.weighted = any(v != 1.0 for v in pw)
+
+    def pixel_weights(self, target: torch.Tensor) -> torch.Tensor | None:
+        """``1 + (w_c - 1) * target`` ``[B,C,h,w]`` (None when every positive weight is 1)."""
+        if not self.weighted:
+            return None
+        return 1.0 + (self.pos_weights - 1.0) * target  # [B,C,h,w]
 
     def per_channel(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Per-channel loss ``[C]`` for logits and targets ``[B,C,h,w]``."""
@@ -68,8 +86,9 @@ class BevLoss(nn.Module):
 class FocalLoss(BevLoss):
     """``torchvision.ops.sigmoid_focal_loss`` per channel; ``alpha < 0`` disables class weighting."""
 
-    def __init__(self, alpha: float = 0.25, gamma: float = 2.0, norm: str = "positives", channel_weights=(1.0, 1.0, 1.0)):
-        super().__init__(channel_weights)
+    def __init__(self, alpha: float = -1.0, gamma: float = 2.0, norm: str = "positives", channel_weights=(1.0, 1.0, 1.0),
+                 pos_weights=(1.0, 1.0, 1.0)):
+        super().__init__(channel_weights, pos_weights)
         if norm not in FOCAL_NORMS:
             raise unknown_name("train.focal_norm", norm, FOCAL_NORMS)
         if not math.isfinite(gamma) or gamma < 0:
@@ -80,6 +99,9 @@ class FocalLoss(BevLoss):
 
     def per_channel(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         loss = sigmoid_focal_loss(logits, target, alpha=self.alpha, gamma=self.gamma, reduction="none")  # [B,C,h,w]
+        pw = self.pixel_weights(target)
+        if pw is not None:
+            loss = loss * pw  # [B,C,h,w]
         if self.norm == "mean":
             return loss.mean(dim=(0, 2, 3))  # [C]
         positives = target.sum(dim=(0, 2, 3)).clamp(min=1.0)  # [C]
@@ -90,13 +112,17 @@ class L1Loss(BevLoss):
     """Mean absolute error between ``sigmoid(logits)`` and the binary targets, per channel."""
 
     def per_channel(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return (torch.sigmoid(logits) - target).abs().mean(dim=(0, 2, 3))  # [C]
+        err = (torch.sigmoid(logits) - target).abs()  # [B,C,h,w]
+        pw = self.pixel_weights(target)
+        if pw is not None:
+            err = err * pw
+        return err.mean(dim=(0, 2, 3))  # [C]
 
 
 def build_loss(train_cfg) -> BevLoss:
     """The loss named by ``train_cfg.loss`` ("focal" | "l1"), configured from the TrainConfig section."""
     if train_cfg.loss == "focal":
-        return FocalLoss(train_cfg.focal_alpha, train_cfg.focal_gamma, train_cfg.focal_norm, train_cfg.channel_weights)
+        return FocalLoss(train_cfg.focal_alpha, train_cfg.focal_gamma, train_cfg.focal_norm, train_cfg.channel_weights, train_cfg.pos_weights)
     if train_cfg.loss == "l1":
-        return L1Loss(train_cfg.channel_weights)
+        return L1Loss(train_cfg.channel_weights, train_cfg.pos_weights)
     raise unknown_name("loss", train_cfg.loss, LOSSES)
