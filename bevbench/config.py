@@ -125,6 +125,7 @@ class LoaderConfig:
     augment: bool = True  # photometric only, training only
     resample: str = "none"  # "none" | "segment" (oversample turns and junctions)
     skip_bad: bool = False  # skip corrupt frames (and log how many) instead of failing
+    verify: bool = False  # compare every file read with its route's checksums.csv (CRC32; docs/data-loading.md)
     train: str = "Town01:01-09"
     val: str = "Town01:00"
     test: str = "Town02:00-09"
@@ -164,10 +165,11 @@ class TrainConfig:
     """Optimisation, losses, metrics, hardware and tracking."""
 
     loss: str = "focal"  # "focal" | "l1"
-    focal_alpha: float = 0.25
+    focal_alpha: float = -1.0  # < 0: no class weighting, as the official CVT's focal loss (alpha -1, gamma 2)
     focal_gamma: float = 2.0
     focal_norm: str = "positives"  # "positives" (per channel: sum / max(#positives, 1)) | "mean" (per-pixel mean)
     channel_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # road, lane, route
+    pos_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # per channel weight of positive pixels (1: the study)
     epochs: int = 50
     max_steps: int = -1
     max_time_min: float = 0.0  # 0: no wall-clock limit
@@ -352,15 +354,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         # cores) keep the six-model quick sweep, evaluation included, within 45 minutes
         "train.max_steps": 250,
         "loader.batch_size": 4,  # official CVT batch; twice the updates of 8 in the same CPU time
+        # lane positives weighted 2: after 250 steps the 2-px lane lines are localised to about a pixel and their
+        # posterior stays under 50 %, so nothing crosses the study's fixed 0.5 threshold (docs/training.md)
+        "train.pos_weights": [1.0, 2.0, 1.0],
         "model.variant": "fast",  # CPU-oriented CVT: 200 x 112 inside, stride-8 taps (docs/models.md)
-        "bev.height": 96,
-        "bev.width": 96,
-        "bev.resolution": 0.4,
-        "bev.ego_offset_px": 20,
-        "bev.trajectory_radius_px": 2,
+        # the study's BEV grid (192 x 192 at 0.2 m/px, lanes 2 px wide under the study labels): at 0.4 m/px the
+        # 0.4 m lane lines were 1-px dashes and no model learned them in 250 steps (docs/training.md)
         "model.dim": 64,
         "model.bev_query": 24,
-        "model.decoder_channels": [32, 16],  # 24 -> 96 = the quick BEV grid
+        "model.decoder_channels": [32, 16, 16],  # 24 -> 192 = the study's BEV grid
         "model.unet_input_height": 128,
         "model.unet_input_width": 128,
     },
