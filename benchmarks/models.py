@@ -30,6 +30,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from synthetic_batch import synthetic_batch  # noqa: E402  (shared with the other benchmark)
 
 #: The fast variant's choices, each measured alone on top of the study CVT (keys of MODEL_VARIANTS["fast"]).
 CHOICES = {
@@ -58,30 +61,6 @@ def entries() -> dict[str, tuple[str, int, dict]]:
 
 
 VARIANTS = entries()
-
-
-def synthetic_batch(cfg, n_cameras: int, batch: int):
-    """Random ImageNet-normalised images with the preset rig's K (rescaled to the loader size) and E."""
-    import numpy as np
-    import torch
-
-    from bevbench.config import CAMERA_LAYOUTS
-    from bevbench.geometry import carla_matrix, intrinsics_from_fov
-
-    H, W = cfg.loader.image_height, cfg.loader.image_width
-    rig = {c.name: c for c in cfg.rig}
-    cams = [rig[name] for name in CAMERA_LAYOUTS[n_cameras]]
-    K = torch.tensor(np.stack([intrinsics_from_fov(c.fov, W, H) for c in cams]), dtype=torch.float32)  # [N,3,3]
-    E = torch.tensor(np.stack([carla_matrix(c.x, c.y, c.z, c.pitch, c.yaw, c.roll) for c in cams]), dtype=torch.float32)
-    g = torch.Generator().manual_seed(0)
-    h, w = cfg.bev.height, cfg.bev.width
-    return {
-        "images": torch.randn(batch, n_cameras, 3, H, W, generator=g),
-        "intrinsics": K.expand(batch, -1, -1, -1).clone(),
-        "extrinsics": E.expand(batch, -1, -1, -1).clone(),
-        "trajectory": (torch.rand(batch, 1, h, w, generator=g) > 0.97).float(),
-        "bev": (torch.rand(batch, 3, h, w, generator=g) > 0.5).float(),
-    }
 
 
 def count_gflops(model, batch) -> float:
