@@ -124,7 +124,11 @@ def test_kill_and_resume_equals_uninterrupted_run(reference, tmp_path, cache_dir
     assert checksums(out) != checksums(ref)  # really interrupted
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-800:]
-    assert checksums(out) == checksums(ref)
+    assert checksums(out) == checksums(ref)  # checksums.csv included: the kept frames' entries hashed from their files
+    from bevbench.data.check import check_dataset
+
+    problems, counts = check_dataset(out, decode=False)
+    assert not problems and counts["routes_without_checksums"] == 0 and counts["verified_files"] == counts["files"] - counts["routes"]
     again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)  # complete: no-op
     assert again.returncode == 0 and checksums(out) == checksums(ref)
 

@@ -3,10 +3,16 @@
 Checks: the manifest; per planned route the calibration (shapes, NaN/inf, rigid E, sizes), the index
 (columns, NaN poses, segment labels, unique frames) and its frame count against the manifest's plan; per frame
 every file exists, is complete (JPEG ends with FFD9, PNG with its IEND chunk), decodes, and has the size the
-calibration / BEV grid says; files no index row refers to, and stray temp files of a killed run.
+calibration / BEV grid says; files no index row refers to, and stray temp files of a killed run. With
+``verify`` (default) every file of a route that has ``checksums.csv`` must have the size and CRC32 recorded
+there when it was written: this catches bit rot and bad copies that still decode. Routes without checksums
+(datasets written before they existed) are counted, not failed; :func:`add_checksums` records them.
+
+One problem per file: the first found (missing, truncated, corrupt, wrong size, then a checksum mismatch).
 """
 from __future__ import annotations
 
+from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,8 +36,9 @@ class Problem:
         return f"{self.path}: {self.message}"
 
 
-def _check_image(path: Path, kind: str, shape: tuple[int, ...], decode: bool) -> str | None:
-    """None when ``path`` is a complete, decodable image of ``shape`` ([H,W,3] or [H,W]); else the problem."""
+def _check_image(path: Path, kind: str, shape: tuple[int, ...], decode: bool, sums: dict | None = None, rel: str = "") -> str | None:
+    """None when ``path`` is a complete, decodable image of ``shape`` ([H,W,3] or [H,W]) whose bytes match
+    its entry ``rel`` of ``sums`` (a route's checksums; None: not verified); else the problem."""
     if not path.is_file():
         return "missing file"
     data = path.read_bytes()
@@ -54,35 +61,37 @@ def _check_image(path: Path, kind: str, shape: tuple[int, ...], decode: bool) ->
             return "corrupt image (does not decode)"
         if img.shape != shape:
             return f"image shape {img.shape}, expected {shape}"
+    return _verify(data, sums, rel)
+
+
+def _verify(data: bytes, sums: dict | None, rel: str) -> str | None:
+    """None when ``data`` has the size and CRC32 ``sums[rel]`` records (or ``sums`` is None); else the problem."""
+    if sums is None:
+        return None
+    if rel not in sums:
+        return f"no entry in {fmt.CHECKSUMS} (added after the route was written?)"
+    size, crc = fmt.checksum_entry(data)
+    want_size, want_crc = sums[rel]
+    if (size, crc) != (want_size, want_crc):
+        return (f"checksum mismatch: {size} bytes with crc32 {crc}, {fmt.CHECKSUMS} recorded {want_size} bytes with crc32 "
+                f"{want_crc} (the file changed after it was written: bit rot or a bad copy)")
     return None
 
 
-def check_dataset(root: str | Path, *, decode: bool = True, progress: bool = False) -> tuple[list[Problem], dict[str, int]]:
-    """Validate the dataset at ``root``. Returns (problems, counts {routes, frames, files}).
+def check_dataset(root: str | Path, *, decode: bool = True, verify: bool = True, progress: bool = False) -> tuple[list[Problem], dict[str, int]]:
+    """Validate the dataset at ``root``. Returns (problems, counts {routes, frames, files, verified_files,
+    routes_with_checksums, routes_without_checksums}).
 
     ``decode=False`` skips decoding (only existence, completeness markers and the tables are checked).
+    ``verify=False`` skips the checksums (``verified_files`` is then 0).
     A missing folder is a :class:`BevbenchError`; everything found inside is reported as a :class:`Problem`.
     """
     root = Path(root)
     if not root.is_dir():
         raise BevbenchError("dataset folder not found", path=root)
     problems: list[Problem] = []
-    counts = {"routes": 0, "frames": 0, "files": 0}
-    planned: dict[tuple[str, int], int] | None = None
-    bev_shape = None
-    try:
-        meta = fmt.read_manifest(root)
-        planned = {}
-        for split in meta.get("splits", {}).values():
-            for r in split.get("routes", []):
-                planned[(str(r["town"]), int(r["route"]))] = int(r["frames"])
-        bev = meta.get("bev", {})
-        if "height" in bev and "width" in bev:
-            bev_shape = (int(bev["height"]), int(bev["width"]))
-    except BevbenchError as exc:
-        problems.append(Problem(str(root / fmt.MANIFEST), _msg(exc)))
-    except (KeyError, TypeError, ValueError) as exc:
-        problems.append(Problem(str(root / fmt.MANIFEST), f"malformed splits/bev section ({exc})"))
+    counts = {"routes": 0, "frames": 0, "files": 0, "verified_files": 0, "routes_with_checksums": 0, "routes_without_checksums": 0}
+    planned, bev_shape = _read_plan(root, problems)
     for p in root.glob(".*.tmp"):
         problems.append(Problem(str(p), "stray temp file (interrupted write?)"))
 
@@ -99,13 +108,64 @@ def check_dataset(root: str | Path, *, decode: bool = True, progress: bool = Fal
             if not rdir.is_dir():
                 problems.append(Problem(str(rdir), "missing route folder (planned in dataset.json)"))
                 continue
-            problems.extend(_check_route(rdir, planned.get((town, rid)) if planned else None, bev_shape, decode, counts))
+            problems.extend(_check_route(rdir, planned.get((town, rid)) if planned else None, bev_shape, decode, counts, verify))
             if bar:
                 bar.advance(task)
     return problems, counts
 
 
-def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool, counts: dict[str, int]) -> list[Problem]:
+def _read_plan(root: Path, problems: list[Problem]) -> tuple[dict[tuple[str, int], int] | None, tuple[int, int] | None]:
+    """The manifest's planned frames per (town, route) and its BEV grid (h, w); a bad manifest is a problem."""
+    planned: dict[tuple[str, int], int] | None = None
+    bev_shape = None
+    try:
+        meta = fmt.read_manifest(root)
+        planned = {}
+        for split in meta.get("splits", {}).values():
+            for r in split.get("routes", []):
+                planned[(str(r["town"]), int(r["route"]))] = int(r["frames"])
+        bev = meta.get("bev", {})
+        if "height" in bev and "width" in bev:
+            bev_shape = (int(bev["height"]), int(bev["width"]))
+    except BevbenchError as exc:
+        problems.append(Problem(str(root / fmt.MANIFEST), _msg(exc)))
+    except (KeyError, TypeError, ValueError) as exc:
+        problems.append(Problem(str(root / fmt.MANIFEST), f"malformed splits/bev section ({exc})"))
+    return planned, bev_shape
+
+
+def add_checksums(root: str | Path, *, progress: bool = False) -> tuple[list[Path], list[Problem]]:
+    """Record ``checksums.csv`` for every complete route that has none (a dataset written before checksums
+    existed), from its files as they are now. Each such route is checked first (decoded): a route with any
+    problem is left without checksums and its problems are returned. Returns (routes given checksums, problems).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise BevbenchError("dataset folder not found", path=root)
+    problems: list[Problem] = []
+    planned, bev_shape = _read_plan(root, problems)
+    if problems:
+        return [], problems
+    todo = [fmt.route_dir(root, t, r) for t, r in fmt.list_routes(root)]
+    todo = [d for d in todo if (d / fmt.INDEX).is_file() and not (d / fmt.CHECKSUMS).is_file()]
+    sealed: list[Path] = []
+    with _progress(progress) as bar:
+        task = bar.add_task("adding checksums", total=len(todo)) if bar else None
+        for rdir in todo:
+            key = (rdir.parent.name, int(rdir.name.split("_", 1)[1]))
+            found = _check_route(rdir, (planned or {}).get(key), bev_shape, True, defaultdict(int), False)
+            problems.extend(found)
+            if not found:
+                cameras = list(fmt.read_calibration(rdir))
+                names = [fmt.CALIBRATION, fmt.INDEX] + [r for f in fmt.read_index(rdir)["frame"] for r in fmt.frame_relpaths(cameras, int(f))]
+                fmt.write_checksums(rdir, {n: fmt.file_checksum(rdir / n) for n in names})
+                sealed.append(rdir)
+            if bar:
+                bar.advance(task)
+    return sealed, problems
+
+
+def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool, counts: dict[str, int], verify: bool = True) -> list[Problem]:
     out: list[Problem] = []
     for p in rdir.rglob(".*.tmp"):
         out.append(Problem(str(p), "stray temp file (interrupted write?)"))
@@ -119,6 +179,14 @@ def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool
     except BevbenchError as exc:
         out.append(Problem(str(rdir / fmt.INDEX), _msg(exc)))
         return out
+    sums = None
+    if verify:
+        try:
+            sums = fmt.read_checksums(rdir)
+        except BevbenchError as exc:
+            out.append(Problem(str(rdir / fmt.CHECKSUMS), _msg(exc)))
+        else:
+            counts["routes_without_checksums" if sums is None else "routes_with_checksums"] += 1
     frames = index["frame"].tolist()
     counts["frames"] += len(frames)
     if planned_frames is not None and len(frames) != planned_frames:
@@ -128,11 +196,17 @@ def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool
     if cal is None:
         return out
     expected: set[Path] = {rdir / fmt.CALIBRATION, rdir / fmt.INDEX}
+    if sums is not None:  # the tables, when nothing else was wrong with them
+        bad = {p.path for p in out}
+        for name in (fmt.CALIBRATION, fmt.INDEX):
+            err = None if str(rdir / name) in bad else _verify((rdir / name).read_bytes(), sums, name)
+            if err:
+                out.append(Problem(str(rdir / name), err))
     for f in frames:
         for cam, c in cal.items():
             path = fmt.image_path(rdir, cam, f)
             expected.add(path)
-            err = _check_image(path, "jpg", (c["height"], c["width"], 3), decode)
+            err = _check_image(path, "jpg", (c["height"], c["width"], 3), decode, sums, path.relative_to(rdir).as_posix())
             if err:
                 out.append(Problem(str(path), err))
         for path, shape in ((fmt.bev_path(rdir, f), (bev_shape + (3,)) if bev_shape else None), (fmt.trajectory_path(rdir, f), bev_shape)):
@@ -140,9 +214,14 @@ def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool
             if shape is None:  # no manifest: take the shape from the first file
                 img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
                 shape = img.shape if img is not None else (0,)
-            err = _check_image(path, "png", tuple(shape), decode)
+            err = _check_image(path, "png", tuple(shape), decode, sums, path.relative_to(rdir).as_posix())
             if err:
                 out.append(Problem(str(path), err))
+    if sums is not None:  # every expected file without a problem matched its checksum
+        bad = {p.path for p in out}
+        counts["verified_files"] += sum(str(path) not in bad for path in expected)
+    if (rdir / fmt.CHECKSUMS).is_file():
+        expected.add(rdir / fmt.CHECKSUMS)
     for path in rdir.rglob("*"):
         if path.is_file() and not path.name.startswith(".") and path not in expected:
             out.append(Problem(str(path), "file not referenced by index.csv / calibration.json"))

@@ -8,6 +8,7 @@ Layout::
     DIR/dataset.json                      manifest: format, version, source, bev grid, rig, splits, config
     DIR/<town>/route_<id:02d>/
         calibration.json                  per camera: K [3,3] (at the stored image size), E [4,4] camera-to-ego
+        checksums.csv                     size and CRC32 of every other file of the route (written before the index)
         index.csv                         one row per frame (INDEX_COLUMNS); written last = the route is complete
         images/<camera>/<frame:06d>.jpg   RGB camera image
         bev/<frame:06d>.png               BEV targets: PNG channels R, G, B = road, lane, route (0 or 255)
@@ -19,6 +20,7 @@ trajectory uint8 {0,1} [h,w].
 from __future__ import annotations
 
 import json
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +37,10 @@ FORMAT_VERSION = 1
 MANIFEST = "dataset.json"
 CALIBRATION = "calibration.json"
 INDEX = "index.csv"
+#: Per route: one row per file of the route (frames, calibration.json, index.csv): ``file`` (path relative to the
+#: route folder, ``/``-separated), ``bytes`` and ``crc32`` (8 hex digits) of the bytes the writer wrote.
+CHECKSUMS = "checksums.csv"
+CHECKSUM_COLUMNS = ("file", "bytes", "crc32")
 CHANNELS = ("road", "lane", "route")
 SEGMENTS = ("straight", "turn", "junction")
 #: Per-frame columns of index.csv: frame number, ego pose in the world (CARLA: metres, degrees), distance along
@@ -106,17 +112,67 @@ def write_frame(
     bev: np.ndarray,
     trajectory: np.ndarray,
     jpeg_quality: int = 90,
+    checksums: dict[str, tuple[int, str]] | None = None,
 ) -> int:
-    """Write one frame's files atomically. Returns the bytes written."""
+    """Write one frame's files atomically. Returns the bytes written. ``checksums`` (a dict) receives
+    ``{path relative to rdir: (bytes, crc32)}`` of each file, computed from the bytes written."""
     total = 0
-    for cam, rgb in images.items():
-        data = encode_image(rgb, jpeg_quality)
-        atomic_write_bytes(image_path(rdir, cam, frame), data)
-        total += len(data)
-    for path, data in ((bev_path(rdir, frame), encode_bev(bev)), (trajectory_path(rdir, frame), encode_trajectory(trajectory))):
+    files = [(image_path(rdir, cam, frame), encode_image(rgb, jpeg_quality)) for cam, rgb in images.items()]
+    files += [(bev_path(rdir, frame), encode_bev(bev)), (trajectory_path(rdir, frame), encode_trajectory(trajectory))]
+    for path, data in files:
         atomic_write_bytes(path, data)
         total += len(data)
+        if checksums is not None:
+            checksums[path.relative_to(rdir).as_posix()] = checksum_entry(data)
     return total
+
+
+# ----------------------------------------------------------------------------------------------- checksums
+def crc32_hex(data: bytes) -> str:
+    """CRC32 of ``data`` as 8 lower-case hex digits (zlib; about 7 GB/s, so verifying costs little beside decoding)."""
+    return f"{zlib.crc32(data) & 0xFFFFFFFF:08x}"
+
+
+def checksum_entry(data: bytes) -> tuple[int, str]:
+    """``(bytes, crc32)`` of a file's content."""
+    return len(data), crc32_hex(data)
+
+
+def file_checksum(path: str | Path) -> tuple[int, str]:
+    """``(bytes, crc32)`` of a file on disk (for frames a killed run wrote and a resume keeps)."""
+    return checksum_entry(Path(path).read_bytes())
+
+
+def frame_relpaths(cameras, frame: int) -> list[str]:
+    """A frame's files relative to its route folder (images per camera, bev, trajectory)."""
+    return [image_path("", c, frame).as_posix() for c in cameras] + [bev_path("", frame).as_posix(), trajectory_path("", frame).as_posix()]
+
+
+def read_checksums(rdir: str | Path) -> dict[str, tuple[int, str]] | None:
+    """``{relative path: (bytes, crc32)}`` from the route's ``checksums.csv``; None when the route has none
+    (written before checksums existed). A malformed file is a :class:`BevbenchError` naming it."""
+    path = Path(rdir) / CHECKSUMS
+    if not path.is_file():
+        return None
+    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    if not lines or tuple(lines[0].split(",")) != CHECKSUM_COLUMNS:
+        raise BevbenchError(f"header is not {','.join(CHECKSUM_COLUMNS)}", path=path, field="header")
+    out: dict[str, tuple[int, str]] = {}
+    for n, line in enumerate(lines[1:], start=2):
+        parts = line.rsplit(",", 2)
+        try:
+            name, size, crc = parts[0], int(parts[1]), parts[2]
+            int(crc, 16)
+        except (IndexError, ValueError):
+            raise BevbenchError(f"malformed row {n}: {line[:80]!r}", path=path, field="crc32") from None
+        out[name] = (size, crc.lower())
+    return out
+
+
+def write_checksums(rdir: str | Path, checksums: dict[str, tuple[int, str]]) -> None:
+    """Write ``checksums.csv`` (rows sorted by file, so the same files give the same bytes)."""
+    rows = [",".join(CHECKSUM_COLUMNS)] + [f"{name},{size},{crc}" for name, (size, crc) in sorted(checksums.items())]
+    atomic_write_text(Path(rdir) / CHECKSUMS, "\n".join(rows) + "\n")
 
 
 # ----------------------------------------------------------------------------------------------- reads
@@ -201,13 +257,23 @@ def read_calibration(rdir: str | Path) -> dict[str, dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------------------------- index
-def write_index(rdir: str | Path, index: pd.DataFrame) -> None:
-    """Write ``index.csv`` (columns INDEX_COLUMNS). Written last: its presence marks the route complete."""
+def write_index(rdir: str | Path, index: pd.DataFrame, checksums: dict[str, tuple[int, str]] | None = None) -> None:
+    """Write ``index.csv`` (columns INDEX_COLUMNS). Written last: its presence marks the route complete.
+
+    ``checksums`` (the frames' ``{relative path: (bytes, crc32)}``, e.g. from :func:`write_frame`): first
+    ``checksums.csv`` is written with those plus ``calibration.json`` and the index itself, then the index.
+    """
     missing = [c for c in INDEX_COLUMNS if c not in index.columns]
     if missing:
         raise ValueError(f"index lacks columns {missing}")
     cols = list(INDEX_COLUMNS) + [c for c in DRIVE_COLUMNS if c in index.columns]
-    atomic_write_text(Path(rdir) / INDEX, index.loc[:, cols].to_csv(index=False, float_format="%.6f"))
+    text = index.loc[:, cols].to_csv(index=False, float_format="%.6f")
+    if checksums is not None:
+        sums = dict(checksums)
+        sums[CALIBRATION] = file_checksum(Path(rdir) / CALIBRATION)
+        sums[INDEX] = checksum_entry(text.encode("utf-8"))
+        write_checksums(rdir, sums)
+    atomic_write_text(Path(rdir) / INDEX, text)
 
 
 def read_index(rdir: str | Path) -> pd.DataFrame:
@@ -258,6 +324,37 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
     if meta.get("version") != FORMAT_VERSION:
         raise BevbenchError(f"version {meta.get('version')!r} not supported (this bevbench reads {FORMAT_VERSION})", path=path, field="version")
     return meta
+
+
+def dataset_digest(root: str | Path) -> str:
+    """16 hex digits of SHA-256 over ``dataset.json`` and, per route in order, its ``checksums.csv`` (which pins
+    every file's bytes) or, on a route without checksums, its ``calibration.json`` and ``index.csv``. The same
+    data gives the same digest on any machine; it reads only these small tables."""
+    import hashlib
+
+    root = Path(root)
+    h = hashlib.sha256((root / MANIFEST).read_bytes())
+    for town, rid in list_routes(root):
+        rdir = route_dir(root, town, rid)
+        names = [CHECKSUMS] if (rdir / CHECKSUMS).is_file() else [CALIBRATION, INDEX]
+        for name in names:
+            path = rdir / name
+            h.update(f"\n{town}/{rdir.name}/{name}\n".encode())
+            h.update(path.read_bytes() if path.is_file() else b"(missing)")
+    return h.hexdigest()[:16]
+
+
+def manifest_split_frames(meta: dict[str, Any]) -> dict[str, int]:
+    """Frames per split of a manifest: the generator's plan (``splits.<s>.frames``) or the recorder's
+    (``splits.<s>`` = route keys, frames from ``routes``)."""
+    out: dict[str, int] = {}
+    routes = meta.get("routes") if isinstance(meta.get("routes"), dict) else {}
+    for split, value in (meta.get("splits") or {}).items():
+        if isinstance(value, dict) and isinstance(value.get("frames"), int):
+            out[split] = value["frames"]
+        elif isinstance(value, list) and all(isinstance(k, str) for k in value):
+            out[split] = sum(int((routes.get(k) or {}).get("frames", 0)) for k in value)
+    return out
 
 
 def list_routes(root: str | Path) -> list[tuple[str, int]]:

@@ -15,7 +15,10 @@
 * **Atomic and resumable** — every file is written by temp file + rename; ``calibration.json`` first,
   ``index.csv`` last (its presence marks the route complete). A rerun skips complete routes and complete
   frames, deletes stray temp files of a killed run and renders the rest, so the result equals an
-  uninterrupted run. ``dataset.json`` (the plan, the rig, the config; no timestamps) is written first; a
+  uninterrupted run.
+* **Checksums** — each worker returns the size and CRC32 of every file it wrote, computed from the bytes it
+  wrote; the parent writes them into the route's ``checksums.csv`` just before ``index.csv``. Frames a killed
+  run left on disk (kept by the resume) are hashed from their files then, so the result is byte-identical. ``dataset.json`` (the plan, the rig, the config; no timestamps) is written first; a
   rerun into a folder made with other settings is an error.
 """
 from __future__ import annotations
@@ -225,6 +228,7 @@ def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
     before = dict(renderer.timing)
     t = {"pose": 0.0, "bev_targets": 0.0, "encode_write": 0.0}
     nbytes = 0
+    sums: dict[str, tuple[int, str]] = {}
     cpu0 = time.process_time()
     for frame in frames:
         t0 = time.process_time()
@@ -239,14 +243,15 @@ def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
         bev = targets.targets(route, s, pose=xy_yaw)
         traj = targets.trajectory(route, s, pose=xy_yaw)
         t3 = time.process_time()
-        nbytes += fmt.write_frame(rdir, frame, images, bev, traj, jpeg_quality=cfg.generate.jpeg_quality)
+        nbytes += fmt.write_frame(rdir, frame, images, bev, traj, jpeg_quality=cfg.generate.jpeg_quality, checksums=sums)
         t4 = time.process_time()
         t["pose"] += t1 - t0
         t["bev_targets"] += t3 - t2
         t["encode_write"] += t4 - t3
     for k, v in renderer.timing.items():
         t[f"render_{k}"] = v - before.get(k, 0.0)
-    return {"town": town, "route": rid, "frames": len(frames), "bytes": nbytes, "seconds": t, "cpu_seconds": time.process_time() - cpu0}
+    return {"town": town, "route": rid, "frames": len(frames), "bytes": nbytes, "seconds": t, "cpu_seconds": time.process_time() - cpu0,
+            "checksums": sums}
 
 
 def _clean_temp(folder: Path) -> int:
@@ -380,13 +385,20 @@ def generate_dataset(
             pending[key] += 1
 
     plan_by_key = {(p.town, p.route_id): p for p in plans}
+    route_sums: dict[tuple[str, int], dict[str, tuple[int, str]]] = {key: {} for key in pending}
     timing: dict[str, float] = {}
     cpu_seconds = 0.0
     rendered = 0
 
     def finish(key: tuple[str, int]) -> None:
         p = plan_by_key[key]
-        fmt.write_index(fmt.route_dir(out, *key), index_frame(world.routes[key], world.states[key]))
+        rdir = fmt.route_dir(out, *key)
+        sums = route_sums.pop(key)
+        for k in range(p.frames):  # frames a killed run wrote (kept, not rendered now): hashed from their files
+            for rel in fmt.frame_relpaths(cameras, k):
+                if rel not in sums:
+                    sums[rel] = fmt.file_checksum(rdir / rel)
+        fmt.write_index(rdir, index_frame(world.routes[key], world.states[key]), checksums=sums)
 
     _WORLD = world
     try:
@@ -404,6 +416,7 @@ def generate_dataset(
             for res in results:
                 key = (res["town"], res["route"])
                 rendered += res["frames"]
+                route_sums[key].update(res["checksums"])
                 cpu_seconds += res["cpu_seconds"]
                 for k, v in res["seconds"].items():
                     timing[k] = timing.get(k, 0.0) + v

@@ -93,7 +93,7 @@ def write_synthetic_dataset(
     for town, rid in routes:
         rdir = fmt.route_dir(root, town, rid)
         fmt.write_calibration(rdir, rig_calibration(rig))
-        rows = []
+        rows, sums = [], {}
         for k in range(frames_per_route):
             if images is None:
                 frame_images = {}
@@ -105,7 +105,7 @@ def write_synthetic_dataset(
             else:
                 frame_images = images
             b, traj = synthetic_bev(bev.height, bev.width, 0.3 * k + rid)
-            fmt.write_frame(rdir, k, frame_images, b, traj, jpeg_quality=jpeg_quality)
+            fmt.write_frame(rdir, k, frame_images, b, traj, jpeg_quality=jpeg_quality, checksums=sums)
             rows.append({"frame": k, "x": float(k), "y": 0.0, "z": 0.0, "pitch": 0.0, "yaw": 0.0, "roll": 0.0, "s_m": float(k), "segment": labels[k % len(labels)]})
-        fmt.write_index(rdir, pd.DataFrame(rows))
+        fmt.write_index(rdir, pd.DataFrame(rows), checksums=sums)
     return root

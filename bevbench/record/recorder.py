@@ -18,7 +18,8 @@ Flow of :func:`record`:
    unless ``record.noise`` is off, :mod:`bevbench.record.noise`; a frame is captured on the first
    tick at which the ego's projection on the route passes ``s_k``; the pose written is the ego's own);
 5. per frame :func:`bevbench.data.format.write_frame`, then the route's progress file
-   ``<out>/.record/<town>/route_<id>.json`` (atomic); ``index.csv`` last when the route is complete.
+   ``<out>/.record/<town>/route_<id>.json`` (atomic); ``checksums.csv`` (from the bytes written; frames of an
+   earlier, interrupted process hashed from their files) and ``index.csv`` last when the route is complete.
 
 Resume: the same command again skips complete routes, checks that a partial route's settings are the ones it
 was started with, and continues after its last frame (drive mode: from the saved ego pose, speed,
@@ -361,10 +362,11 @@ def record_route(
     mode = cfg.record.mode
     quality = int(cfg.generate.jpeg_quality)
     written = 0
+    sums: dict[str, tuple[int, str]] = {}
 
     def commit(frame: int, images, bev, traj, row, drive_state) -> None:
         nonlocal written
-        written += fmt.write_frame(rdir, frame, images, bev, traj, jpeg_quality=quality)
+        written += fmt.write_frame(rdir, frame, images, bev, traj, jpeg_quality=quality, checksums=sums)
         rows.append(row)
         progress["drive"] = drive_state
         fmt.atomic_write_json(ppath, progress)  # after the frame's files: a listed frame is a complete frame
@@ -393,7 +395,11 @@ def record_route(
     else:
         raise BevbenchError(f"unknown recording mode {mode!r}; valid: {', '.join(MODES)}", field="record.mode")
 
-    fmt.write_index(rdir, pd.DataFrame(rows, columns=list(fmt.INDEX_COLUMNS)))  # last: the route is complete
+    for k in range(done):  # frames an earlier (interrupted) process wrote: hashed from their files
+        for rel in fmt.frame_relpaths(calibration, int(rows[k]["frame"])):
+            if rel not in sums:
+                sums[rel] = fmt.file_checksum(rdir / rel)
+    fmt.write_index(rdir, pd.DataFrame(rows, columns=list(fmt.INDEX_COLUMNS)), checksums=sums)  # last: the route is complete
     ppath.unlink(missing_ok=True)
     return RouteResult(route.town, route.route_id, len(rows), len(rows) - done, False, written)
 
