@@ -153,6 +153,7 @@ def test_corrupt_image_is_error_naming_file(tiny):
 
 def test_skip_bad_drops_and_substitutes_frames_and_logs(tiny, caplog):
     rdir = fmt.route_dir(tiny, "Town01", 1)
+    (rdir / fmt.CHECKSUMS).unlink()  # a route written before checksums: build-time checks are a stat per file
     fmt.bev_path(rdir, 1).unlink()  # missing -> dropped at build time
     fmt.image_path(rdir, "left", 2).write_bytes(b"")  # empty -> dropped at build time
     fmt.trajectory_path(rdir, 4).write_bytes(b"not a png at all")  # corrupt -> substituted at read time
@@ -167,6 +168,30 @@ def test_skip_bad_drops_and_substitutes_frames_and_logs(tiny, caplog):
         assert ds[3]["frame"] == 5
     with pytest.raises(BevbenchError, match="bev/000001.png: missing file"):
         RouteDataset(tiny, "Town01", 1, CAMS4, (36, 64))
+
+
+def test_skip_bad_drops_changed_files_and_verify_checks_every_read(tiny, caplog):
+    rdir = fmt.route_dir(tiny, "Town01", 1)
+    path = fmt.image_path(rdir, "front", 3)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] = 0x55 if data[len(data) // 2] != 0x55 else 0x56  # one byte of bit rot in the scan
+    path.write_bytes(bytes(data))
+    assert fmt.read_image(path).shape == (36, 64, 3)  # still decodes
+    assert RouteDataset(tiny, "Town01", 1, CAMS4, (36, 64))[3]["frame"] == 3  # unverified: read as it is
+    with caplog.at_level(logging.WARNING, logger="bevbench.data.dataset"):
+        ds = RouteDataset(tiny, "Town01", 1, CAMS4, (36, 64), skip_bad=True)
+    assert ds.skipped == 1 and ds.frames == [0, 1, 2, 4, 5]
+    assert "frame 3 (images/front/000003.jpg: checksum mismatch" in caplog.text
+    verified = RouteDataset(tiny, "Town01", 1, CAMS4, (36, 64), verify=True)
+    assert verified[2]["frame"] == 2
+    with pytest.raises(BevbenchError, match=r"images/front/000003\.jpg: checksum mismatch"):
+        verified[3]
+    assert RouteDataset(tiny, "Town01", 1, ["left", "rear"], (36, 64), verify=True)[3]["frame"] == 3  # front not loaded
+    (rdir / fmt.CHECKSUMS).unlink()  # an older route: verify cannot check it, says so once, reads it
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="bevbench.data.dataset"):
+        assert RouteDataset(tiny, "Town01", 1, CAMS4, (36, 64), verify=True)[3]["frame"] == 3
+    assert "no checksums.csv" in caplog.text
 
 
 def test_missing_route_folder_and_bad_size(tiny):

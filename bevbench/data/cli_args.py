@@ -14,6 +14,7 @@ FLAG_KEYS = {
     "camera_names": "loader.camera_names",
     "resample": "loader.resample",
     "skip_bad": "loader.skip_bad",
+    "verify": "loader.verify",
     "augment": "loader.augment",
     "batch_size": "loader.batch_size",
     "workers": "loader.workers",
@@ -24,11 +25,13 @@ FLAG_KEYS = {
 
 
 def add_loader_arguments(parser: argparse.ArgumentParser) -> argparse._ArgumentGroup:
-    """Add ``--camera-names --resample --skip-bad --no-augment --batch-size --workers --train/val/test-routes``."""
+    """Add ``--camera-names --resample --skip-bad --verify --no-augment --batch-size --workers --train/val/test-routes``."""
     g = parser.add_argument_group("data loading")
     g.add_argument("--camera-names", default=None, metavar="NAMES", help="loader.camera_names: comma list, e.g. front,rear (overrides --cameras)")
     g.add_argument("--resample", default=None, choices=("none", "segment"), help="loader.resample: 'segment' draws straight/turn/junction frames equally often")
-    g.add_argument("--skip-bad", action="store_true", default=None, help="loader.skip_bad: skip frames with missing/corrupt files (logged) instead of failing")
+    g.add_argument("--skip-bad", action="store_true", default=None,
+                   help="loader.skip_bad: skip frames with missing, corrupt or changed (checksum) files (logged) instead of failing")
+    g.add_argument("--verify", action="store_true", default=None, help="loader.verify: check every file read against its route's checksums")
     g.add_argument("--no-augment", dest="augment", action="store_false", default=None, help="loader.augment off (photometric training augmentation)")
     g.add_argument("--batch-size", type=int, default=None, help="loader.batch_size")
     g.add_argument("--workers", type=int, default=None, help="loader.workers (DataLoader worker processes)")

@@ -95,7 +95,7 @@ class BevDataModule(L.LightningDataModule):
     """Train / val / test loaders from ``cfg.loader`` over the dataset at ``data_dir`` (module docstring).
 
     Uses ``cfg.loader`` (splits, cameras / camera_names, image_height / image_width, batch_size, workers,
-    augment, resample, skip_bad), ``cfg.bev`` (must match the dataset's grid) and ``cfg.train.seed``.
+    augment, resample, skip_bad, verify), ``cfg.bev`` (must match the dataset's grid) and ``cfg.train.seed``.
     """
 
     def __init__(self, cfg: Config, data_dir: str | Path):
@@ -166,7 +166,8 @@ class BevDataModule(L.LightningDataModule):
             raise BevbenchError(f"routes {', '.join(missing)} not in the dataset {self.data_dir} (it has: {have})", field=field)
         parts = [
             RouteDataset(
-                self.data_dir, t, r, self.cameras, self.image_size, transform=transform, skip_bad=self.cfg.loader.skip_bad, manifest=manifest, raw=True
+                self.data_dir, t, r, self.cameras, self.image_size, transform=transform, skip_bad=self.cfg.loader.skip_bad, manifest=manifest, raw=True,
+                verify=self.cfg.loader.verify,
             )
             for t, r in routes
         ]

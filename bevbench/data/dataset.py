@@ -17,8 +17,11 @@ above in the consuming process: float images would be 4x the bytes through share
 Checks: the cameras must exist in ``calibration.json``; each decoded image must have the calibration's width
 and height; BEV and trajectory rasters must have the manifest's grid size; a missing or corrupt file is a
 :class:`BevbenchError` naming it. With ``skip_bad=True`` frames with missing or empty files are dropped when
-the dataset is built (one ``stat`` per file) and a frame that fails to decode later is replaced by the next
-good frame; both are logged with counts.
+the dataset is built (one ``stat`` per file; on a route with ``checksums.csv`` every file is read and its
+CRC32 compared instead, so bit rot that still decodes is dropped too) and a frame that fails to decode later
+is replaced by the next good frame; both are logged with counts. With ``verify=True`` (``loader.verify``) every
+read compares the bytes with the route's checksums (a CRC32 of bytes already in memory) and a changed file is
+a :class:`BadFileError` like an undecodable one.
 """
 from __future__ import annotations
 
@@ -46,15 +49,35 @@ class BadFileError(BevbenchError):
     """A missing, empty, unreadable or undecodable frame file (what ``skip_bad`` skips)."""
 
 
-def _decode(path: Path, flags: int) -> np.ndarray:
-    """Read and decode one image file (uint8, OpenCV channel order); missing/corrupt -> BadFileError."""
+def _read_bytes(path: Path) -> bytes:
     try:
         with open(path, "rb") as fh:
-            data = np.frombuffer(fh.read(), dtype=np.uint8)
+            return fh.read()
     except FileNotFoundError:
         raise BadFileError("missing file", path=path) from None
     except OSError as exc:
         raise BadFileError(f"unreadable file ({exc})", path=path) from exc
+
+
+def _mismatch(raw: bytes, expected: tuple[int, str] | None) -> str | None:
+    """None when ``raw`` has the recorded ``(bytes, crc32)``; else the problem."""
+    if expected is None:
+        return f"no entry in {fmt.CHECKSUMS}"
+    got = fmt.checksum_entry(raw)
+    if got != tuple(expected):
+        return f"checksum mismatch ({got[0]} bytes, crc32 {got[1]}; {fmt.CHECKSUMS} recorded {expected[0]} bytes, crc32 {expected[1]})"
+    return None
+
+
+def _decode(path: Path, flags: int, sums: dict[str, tuple[int, str]] | None = None, rel: str = "") -> np.ndarray:
+    """Read and decode one image file (uint8, OpenCV channel order); missing/corrupt -> BadFileError. With
+    ``sums`` (the route's checksums) the bytes must match entry ``rel`` first."""
+    raw = _read_bytes(path)
+    if sums is not None:
+        problem = _mismatch(raw, sums.get(rel))
+        if problem:
+            raise BadFileError(f"{problem}: the file changed after it was written", path=path)
+    data = np.frombuffer(raw, dtype=np.uint8)
     img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
         raise BadFileError("corrupt or unreadable image", path=path)
@@ -90,7 +113,10 @@ class RouteDataset(torch.utils.data.Dataset):
         transform: photometric augmentation: a callable on a list of RGB uint8 [H,W,3] images (one per
             camera) returning the same, e.g. :class:`bevbench.data.augment.PhotometricAugment`; or an
             albumentations ``Compose`` (applied to each image). ``None``: no augmentation.
-        skip_bad: drop frames with missing/empty files and substitute undecodable ones instead of failing.
+        skip_bad: drop frames with missing/empty files (and, where the route has checksums, changed ones) and
+            substitute undecodable ones instead of failing.
+        verify: compare every file read with the route's ``checksums.csv`` (``loader.verify``); a route without
+            checksums (older dataset) is read unverified, with one warning.
         manifest: the already-read ``dataset.json`` (read from ``root`` when ``None``).
         raw: return images, bev and trajectory as uint8 (images [N,H,W,3] RGB as decoded, rasters {0,1}) and leave
             :func:`finalize_batch` to the consumer: what the DataModule's workers do, so that 4x fewer bytes
@@ -109,6 +135,7 @@ class RouteDataset(torch.utils.data.Dataset):
         *,
         manifest: dict[str, Any] | None = None,
         raw: bool = False,
+        verify: bool = False,
     ):
         self.root = Path(root)
         self.town = str(town)
@@ -118,6 +145,7 @@ class RouteDataset(torch.utils.data.Dataset):
         self.transform = transform
         self.skip_bad = bool(skip_bad)
         self.raw = bool(raw)
+        self.verify = bool(verify)
         self.rdir = fmt.route_dir(self.root, self.town, self.route_id)
         if not self.cameras:
             raise BevbenchError("no cameras selected", field="loader.camera_names")
@@ -150,10 +178,15 @@ class RouteDataset(torch.utils.data.Dataset):
         index = fmt.read_index(self.rdir)
         frames = index["frame"].to_numpy(dtype=int)
         segments = index["segment"].astype(str).to_numpy()
-        good = self._check_files(frames)
+        sums = fmt.read_checksums(self.rdir) if (self.verify or self.skip_bad) else None
+        if self.verify and sums is None:
+            log.warning("%s: no %s (written before checksums existed): loader.verify cannot check this route", self.rdir, fmt.CHECKSUMS)
+        self._sums = sums if self.verify else None  # checked on every read
+        good = self._check_files(frames, sums if self.skip_bad else None)
         self.skipped = int((~good).sum())
         if self.skipped:
-            log.warning("%s: skipped %d of %d frames with missing or empty files", self.rdir, self.skipped, len(frames))
+            log.warning("%s: skipped %d of %d frames with missing, empty or changed files: %s", self.rdir, self.skipped, len(frames),
+                        "; ".join(self.skip_reasons))
         self.frames = frames[good].tolist()
         self.segments = segments[good].tolist()
         self.read_failures = 0  # frames substituted at read time in this process (skip_bad)
@@ -165,20 +198,27 @@ class RouteDataset(torch.utils.data.Dataset):
         files = [fmt.image_path(self.rdir, c, frame) for c in self.cameras]
         return files + [fmt.bev_path(self.rdir, frame), fmt.trajectory_path(self.rdir, frame)]
 
-    def _check_files(self, frames: np.ndarray) -> np.ndarray:
-        """bool [F]: every file of the frame exists and is non-empty (one stat per file)."""
+    def _check_files(self, frames: np.ndarray, sums: dict[str, tuple[int, str]] | None = None) -> np.ndarray:
+        """bool [F]: every file of the frame exists and is non-empty (one stat per file); with ``sums`` every
+        file is read and must match its checksum. ``self.skip_reasons`` names each dropped frame's file."""
         good = np.ones(len(frames), dtype=bool)
+        self.skip_reasons: list[str] = []
         for i, frame in enumerate(frames):
             for path in self._frame_files(int(frame)):
                 try:
-                    ok = os.stat(path).st_size > 0
-                    problem = "empty file"
+                    if sums is None:
+                        ok, problem = os.stat(path).st_size > 0, "empty file"
+                    else:
+                        raw = path.read_bytes()
+                        problem = "empty file" if not raw else _mismatch(raw, sums.get(path.relative_to(self.rdir).as_posix()))
+                        ok = problem is None
                 except FileNotFoundError:
                     ok, problem = False, "missing file"
                 if not ok:
                     if not self.skip_bad:
                         raise BadFileError(f"{problem} (frame {int(frame)}; --skip-bad skips such frames)", path=path)
                     good[i] = False
+                    self.skip_reasons.append(f"frame {int(frame)} ({path.relative_to(self.rdir).as_posix()}: {problem})")
                     break
         return good
 
@@ -201,9 +241,10 @@ class RouteDataset(torch.utils.data.Dataset):
         frame = self.frames[i]
         H, W = self.image_size
         images = np.empty((len(self.cameras), H, W, 3), np.uint8)  # [N,H,W,3]
+        sums = self._sums
         for n, cam in enumerate(self.cameras):
             path = fmt.image_path(self.rdir, cam, frame)
-            rgb = _decode(path, cv2.IMREAD_COLOR_RGB)  # [h0,w0,3]
+            rgb = _decode(path, cv2.IMREAD_COLOR_RGB, sums, f"images/{cam}/{frame:06d}.jpg")  # [h0,w0,3]
             sh, sw = self.stored_size[cam]
             if rgb.shape[:2] != (sh, sw):
                 raise BevbenchError(
@@ -218,9 +259,9 @@ class RouteDataset(torch.utils.data.Dataset):
                 images[n] = rgb
         h, w = self.bev_hw
         bev_file = fmt.bev_path(self.rdir, frame)
-        bev_rgb = _decode(bev_file, cv2.IMREAD_COLOR_RGB)  # [h,w,3] R, G, B = road, lane, route
+        bev_rgb = _decode(bev_file, cv2.IMREAD_COLOR_RGB, sums, f"bev/{frame:06d}.png")  # [h,w,3] R, G, B = road, lane, route
         traj_file = fmt.trajectory_path(self.rdir, frame)
-        traj = _decode(traj_file, cv2.IMREAD_GRAYSCALE)  # [h,w]
+        traj = _decode(traj_file, cv2.IMREAD_GRAYSCALE, sums, f"trajectory/{frame:06d}.png")  # [h,w]
         for path, arr in ((bev_file, bev_rgb), (traj_file, traj)):
             if arr.shape[:2] != (h, w):
                 raise BevbenchError(f"raster is {arr.shape[1]}x{arr.shape[0]}, dataset.json bev grid is {w}x{h}", path=path)
