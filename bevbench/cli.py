@@ -35,7 +35,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        code = args.func(args)
+        from bevbench.console import quiet_console
+
+        with quiet_console(verbose=getattr(args, "verbose", True)):  # only the commands with --verbose are quietened
+            code = args.func(args)
     except BevbenchError as exc:
         print(f"bevbench {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -33,3 +33,48 @@ def test_loader_flags_reach_the_config(command):
     cfg = resolve("smoke", loader_overrides(args))
     assert cfg.loader.resample == "segment" and cfg.loader.skip_bad is True
     assert cfg.loader.camera_names == ["front", "rear"]
+
+
+def test_quiet_console_silences_library_noise_only():
+    """The known noise is dropped where it arises; real warnings and every warning of our own code still show;
+    --verbose (verbose=True) shows everything; logger levels are restored afterwards."""
+    import logging
+    import warnings
+
+    from bevbench.console import quiet_console
+
+    def shown() -> list[str]:
+        cases = [  # (message, category, module the warning is attributed to)
+            ("Checkpoint directory /runs/x exists and is not empty.", UserWarning, "lightning.pytorch.callbacks.model_checkpoint"),
+            ("`isinstance(treespec, LeafSpec)` is deprecated", FutureWarning, "lightning.pytorch.utilities._pytree"),
+            ("starlette.middleware.wsgi is deprecated", DeprecationWarning, "mlflow.server.fastapi_app"),
+            ("our own deprecation", DeprecationWarning, "bevbench.data.dataset"),
+            ("our own future change", FutureWarning, "bevbench.training.run"),
+            ("The number of training batches (4) is smaller than the logging interval", UserWarning, "lightning.pytorch.loops.fit_loop"),
+        ]
+        with warnings.catch_warnings(record=True) as rec:
+            for msg, cat, module in cases:
+                warnings.warn_explicit(msg, cat, f"{module.replace('.', '/')}.py", 1, module=module)
+        return [str(w.message) for w in rec]
+
+    rank_zero = logging.getLogger("lightning.pytorch.utilities.rank_zero")  # Lightning's tips and INFO lines
+    before = {n: logging.getLogger(n).level for n in ("lightning.pytorch", "mlflow")}
+    with quiet_console():
+        assert shown() == ["our own deprecation", "our own future change",
+                           "The number of training batches (4) is smaller than the logging interval"]
+        assert not rank_zero.isEnabledFor(logging.INFO) and rank_zero.isEnabledFor(logging.WARNING)
+        assert not logging.getLogger("mlflow.store.db.utils").isEnabledFor(logging.INFO)
+        assert logging.getLogger("bevbench.data.dataset").isEnabledFor(logging.WARNING)
+    assert {n: logging.getLogger(n).level for n in before} == before
+    with quiet_console(verbose=True):
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            assert len(shown()) == 6
+        assert rank_zero.isEnabledFor(logging.INFO)
+
+
+@pytest.mark.parametrize("command", ["train", "sweep", "evaluate", "demo"])
+def test_long_commands_take_verbose(command):
+    args = ["--run", "r", "--town", "T", "--data", "d"] if command == "evaluate" else ([] if command == "demo" else ["--data", "d"])
+    assert build_parser().parse_args([command, *args, "--verbose"]).verbose is True
+    assert build_parser().parse_args([command, *args]).verbose is False

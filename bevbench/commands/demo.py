@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from bevbench.console import add_verbose_argument
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -18,6 +20,7 @@ def register(subparsers) -> None:
     p.add_argument("--only", nargs="+", metavar="NAME", help="sweep only these models, e.g. cvt-l1-4cam unet-l1-4cam")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
     p.add_argument("--workers", type=int, default=None, help="generator worker processes (default: the preset's)")
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 

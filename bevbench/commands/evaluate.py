@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from bevbench.console import add_verbose_argument
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -20,6 +22,7 @@ def register(subparsers) -> None:
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--split-name", default=None, help="metric prefix / artifact folder (default: test)")
     p.add_argument("--tracking-uri", default=None, help="MLflow URI (default: $MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db)")
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from bevbench.console import add_verbose_argument
 from bevbench.data.cli_args import add_loader_arguments, loader_overrides
 
 #: CLI hardware flags -> config keys (passed through to every child's Lightning Trainer).
@@ -33,6 +34,7 @@ def register(subparsers) -> None:
                    help="dotted config override, e.g. --set train.lr=1e-3 'sweep.grid=[...]'")
     p.add_argument("--dry-run", action="store_true", help="print the sweep key and the children; train nothing")
     add_loader_arguments(p)  # --resample segment, --skip-bad, ... for every child
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from bevbench.console import add_verbose_argument
 from bevbench.data.cli_args import add_loader_arguments, loader_overrides
 
 
@@ -32,6 +33,7 @@ def register(subparsers) -> None:
                    help="train.precision: 32-true | bf16-mixed (CPU, Ampere+ GPUs) | 16-mixed (older GPUs) | ...")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key, e.g. train.lr=1e-3 (repeatable)")
     add_loader_arguments(p)  # --resample segment, --skip-bad, --camera-names, ...
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 
