@@ -18,6 +18,7 @@ from torch import nn
 
 import bevbench.models
 from bevbench.config import BevConfig, resolve
+from bevbench.data import format as fmt
 from bevbench.data.synthetic import write_synthetic_dataset
 from bevbench.errors import BevbenchError
 from bevbench.training import module as module_mod
@@ -288,6 +289,53 @@ def test_resume_continues_killed_run_under_same_mlflow_run(data_dir, workdir, mo
     steps = sorted(m.step for m in client.get_metric_history(run_id, "val/loss"))
     assert len(steps) == 2 and steps[0] < steps[1]  # epoch 0 from the killed process, epoch 1 from the resume
     assert run.data.tags["resumed_from"].endswith("last.ckpt")
+
+
+def test_failed_run_on_bad_input_does_not_block_the_next_one(data_dir, workdir, tmp_path):
+    """Bad input found at build time leaves no run behind; bad input found during the first epoch leaves a FAILED
+    run without checkpoint, and the same command after the fix starts afresh (the failed MLflow run deleted)."""
+    import shutil
+
+    data = tmp_path / "ds"
+    shutil.copytree(data_dir, data)
+    cfg = _cfg(workdir, **{"train.loss": "l1", "train.log_images": False, "train.epochs": 1})
+    run_dir = workdir / "runs" / "cvt-l1-4cam-bad-input"
+    front = data / "Town01" / "route_02" / "images" / "front" / "000003.jpg"
+    good = front.read_bytes()
+    front.unlink()
+    with pytest.raises(BevbenchError, match="000003.jpg: missing file"):
+        run_mod.train(cfg, data, run_name=run_dir.name)
+    assert not run_dir.exists()  # found before any run existed
+    front.write_bytes(good[:20] + bytes(len(good) // 3))  # exists, does not decode: found while training
+    with pytest.raises(BevbenchError, match="000003.jpg: corrupt"):
+        run_mod.train(cfg, data, run_name=run_dir.name)
+    failed = json.loads((run_dir / "run.json").read_text())["run_id"]
+    client = tracking.client(cfg.train.tracking_uri)
+    assert client.get_run(failed).info.status == "FAILED" and not list(run_dir.glob("*.ckpt"))
+    front.write_bytes(good)  # the input fixed: the same command runs
+    res = run_mod.train(cfg, data, run_name=run_dir.name)
+    assert res["run_id"] != failed and client.get_run(res["run_id"]).info.status == "FINISHED"
+    assert client.get_run(failed).info.lifecycle_stage == "deleted"
+    assert json.loads((run_dir / "run.json").read_text())["run_id"] == res["run_id"]
+    (inp,) = client.get_run(res["run_id"]).inputs.dataset_inputs  # the dataset it was trained on
+    assert inp.dataset.digest == fmt.dataset_digest(data) == fmt.dataset_digest(data_dir) and inp.dataset.name == "ds"
+    with pytest.raises(BevbenchError, match="--resume"):  # a run with a checkpoint is never cleared
+        run_mod.train(cfg, data, run_name=run_dir.name)
+
+
+def test_dataset_digest_tells_data_apart(data_dir, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(data_dir, copy)
+    assert fmt.dataset_digest(copy) == fmt.dataset_digest(data_dir)  # content, not the path
+    rdir = fmt.route_dir(copy, "Town01", 1)
+    sums = fmt.read_checksums(rdir)
+    path = fmt.bev_path(rdir, 0)
+    path.write_bytes(fmt.encode_bev(np.zeros((3, 4, 4), np.uint8)))  # other data, checksums rewritten to match
+    sums["bev/000000.png"] = fmt.file_checksum(path)
+    fmt.write_checksums(rdir, sums)
+    assert fmt.dataset_digest(copy) != fmt.dataset_digest(data_dir)
 
 
 def test_resume_without_run_and_bad_names(data_dir, workdir):

@@ -8,7 +8,11 @@ A training run has a deterministic folder ``<train.runs_dir>/<run name>/`` holdi
     eval/<split>/per_frame.parquet, summary.json, iou_vs_threshold.csv   of each evaluate()
     eval/threshold_selection.json   the per-channel thresholds selected on the validation routes (once)
 
-``resume=True`` continues from ``last.ckpt`` under the same MLflow run id (from ``run.json``).
+``resume=True`` continues from ``last.ckpt`` under the same MLflow run id (from ``run.json``). The datasets are
+built (every file stat'ed, the first frame decoded) before the MLflow run or the folder exist, so bad input
+leaves nothing behind; a run that failed later but before its first checkpoint (status FAILED, no ``*.ckpt``)
+does not block the same command: its folder is cleared and its MLflow run deleted (MLflow's trash keeps it).
+Each run logs its dataset as an MLflow dataset input (:func:`bevbench.training.tracking.log_dataset`).
 """
 from __future__ import annotations
 
@@ -192,18 +196,16 @@ def train(
         state = _attach_run_file(run_file)
         tracking_uri, run_id = state["tracking_uri"], state["run_id"]
     else:
-        if run_file.is_file():
-            raise BevbenchError(
-                f"run folder already holds run {json.loads(run_file.read_text()).get('run_id')}; pass --resume to continue it, "
-                "or remove the folder / pick another run name",
-                path=run_dir,
-                field="run name",
-            )
         tracking_uri = tracking.resolve_tracking_uri(t.tracking_uri)
         run_id = None
+        if run_file.is_file():  # only a run that failed before its first checkpoint is cleared; else an error
+            _clear_failed_attempt(run_dir, tracking_uri)
 
     _seed(cfg)
     datamodule = BevDataModule(cfg, data_dir)
+    # bad input (missing, empty, changed or undecodable first files, wrong sizes) fails here, before any run exists
+    frames = {"train": len(datamodule.split_dataset(cfg.loader.train, train=True, field="loader.train")),
+              "val": len(datamodule.split_dataset(cfg.loader.val, field="loader.val"))}
     module = BevModule(cfg.to_dict())
     all_tags = run_tags(cfg, tags)
     if parent_run_id:
@@ -220,6 +222,8 @@ def train(
     elif rank == 0:
         mlflow_client.update_run(run_id, status="RUNNING")
         mlflow_client.set_tag(run_id, "resumed_from", ckpt_path or "scratch")
+    if rank == 0:
+        tracking.log_dataset(mlflow_client, run_id, data_dir, frames, {"train": cfg.loader.train, "val": cfg.loader.val})
 
     cams = camera_names(cfg.loader)
     callbacks = [
@@ -230,7 +234,7 @@ def train(
     ]
     if t.log_images:
         callbacks.append(PredictionFigures(t.figure_frames, cams.index("front") if "front" in cams else 0))
-    val_batches = -(-len(datamodule.split_dataset(cfg.loader.val, field="loader.val")) // int(cfg.loader.batch_size))
+    val_batches = -(-frames["val"] // int(cfg.loader.batch_size))
     callbacks.append(OneCycleControl(t.max_time_min * 60.0 if t.max_time_min > 0 else None, val_batches=val_batches))
     if t.early_stopping > 0:
         callbacks.append(EarlyStopping(monitor="val/loss", mode="min", patience=int(t.early_stopping)))
@@ -279,6 +283,29 @@ def train(
         "epochs": int(trainer.current_epoch),
         "train_seconds": seconds,
     }
+
+
+def _clear_failed_attempt(run_dir: Path, tracking_uri: str) -> None:
+    """The run folder holds a ``run.json``: clear it when its run FAILED before any checkpoint (e.g. on bad input,
+    since fixed), deleting that MLflow run; anything else (a checkpoint, a run still RUNNING or KILLED) is an
+    error: ``--resume`` continues it, or pick another name."""
+    from bevbench.training import tracking
+
+    state = json.loads((run_dir / RUN_FILE).read_text())
+    old = state.get("run_id")
+    status = None
+    if not any(run_dir.glob("*.ckpt")):
+        try:
+            status = tracking.client(state.get("tracking_uri") or tracking_uri).get_run(old).info.status
+        except Exception:  # noqa: BLE001 (another store, a deleted run: not ours to clear)
+            status = None
+    if status != "FAILED":
+        raise BevbenchError(f"run folder already holds run {old}; pass --resume to continue it, or remove the folder / pick another run name",
+                            path=run_dir, field="run name")
+    tracking.client(state.get("tracking_uri") or tracking_uri).delete_run(old)
+    for name in (RUN_FILE, "config.json"):
+        (run_dir / name).unlink(missing_ok=True)
+    log.warning("%s: run %s failed before its first checkpoint; deleted (MLflow's trash keeps it), starting afresh", run_dir, old)
 
 
 def routes_for(data_dir: str | Path, spec_or_town: str) -> str:

@@ -174,6 +174,28 @@ def log_config(mlflow_client, run_id: str, cfg: Config) -> None:
     mlflow_client.log_text(run_id, cfg.to_json(), CONFIG_ARTIFACT)
 
 
+def log_dataset(mlflow_client, run_id: str, data_dir: str | Path, frames: dict[str, int], routes: dict[str, str]) -> None:
+    """Log the run's dataset as an MLflow dataset input (the UI's Dataset column): name = the folder's name,
+    digest = :func:`bevbench.data.format.dataset_digest` (so runs on different data are told apart), source =
+    the absolute folder, profile = the manifest's frames per split and whether the files carry checksums. The
+    input's tags give what this run loaded: ``frames.<split>`` (after ``--skip-bad``) and ``routes.<split>``.
+    Logging the same dataset again (a resume) adds nothing."""
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    from bevbench.data import format as fmt
+
+    root = Path(data_dir).resolve()
+    meta = fmt.read_manifest(root)
+    checked = [(fmt.route_dir(root, t, r) / fmt.CHECKSUMS).is_file() for t, r in fmt.list_routes(root)]
+    profile = {"source": meta.get("source"), "frames": fmt.manifest_split_frames(meta),
+               "checksums": "crc32" if checked and all(checked) else ("partial" if any(checked) else "none")}
+    dataset = Dataset(name=root.name, digest=fmt.dataset_digest(root), source_type="local", source=json.dumps({"uri": str(root)}),
+                      profile=json.dumps(profile, sort_keys=True))  # MLflow's own form of a local folder source
+    tags = [InputTag("mlflow.data.context", "training")]
+    tags += [InputTag(f"frames.{k}", str(v)) for k, v in frames.items()] + [InputTag(f"routes.{k}", str(v)) for k, v in routes.items()]
+    mlflow_client.log_inputs(run_id, datasets=[DatasetInput(dataset, tags)])
+
+
 def load_run_config(mlflow_client, run_id: str) -> Config:
     """The :class:`Config` a run logged (its ``config.json`` artifact)."""
     with tempfile.TemporaryDirectory() as tmp:
