@@ -9,8 +9,9 @@ def register(subparsers) -> None:
         "ui",
         help="start the MLflow UI (127.0.0.1) for the project's tracking URI and print its address",
         description="Starts `mlflow ui` on 127.0.0.1 over the tracking store the sweeps and trainings use "
-        "(--tracking-uri > $MLFLOW_TRACKING_URI > sqlite:///<cwd>/mlflow.db). Ctrl-C stops it. For an http(s) "
-        "tracking URI (a shared MLflow server) nothing is started: that server already is the UI.",
+        "(--tracking-uri > $MLFLOW_TRACKING_URI > sqlite:///<cwd>/mlflow.db). Ctrl-C or SIGTERM stops it and every "
+        "process it started within 10 s; MLflow's job execution (not needed to browse runs) is off, so it idles "
+        "at almost no CPU. For an http(s) tracking URI (a shared MLflow server) nothing is started: that server already is the UI.",
     )
     p.add_argument("--port", type=int, default=5000, help="TCP port on 127.0.0.1 (default 5000)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI")
@@ -19,11 +20,10 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import os
-    import signal
     import socket
-    import subprocess
     import sys
 
+    from bevbench import proctree
     from bevbench.config import Config
     from bevbench.errors import BevbenchError
     from bevbench.sweep import resolve_tracking_uri
@@ -39,21 +39,7 @@ def run(args: argparse.Namespace) -> int:
             raise BevbenchError(f"port {args.port} on 127.0.0.1 is already in use; choose another", field="--port")
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", "127.0.0.1",
            "--port", str(args.port), "--workers", "1"]
-    proc = subprocess.Popen(cmd, start_new_session=True)  # own process group: stopped as a whole below
-    print(f"MLflow UI: http://127.0.0.1:{args.port} (tracking URI {uri}); Ctrl-C stops it", flush=True)
-
-    def stop(*_):
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-
-    signal.signal(signal.SIGTERM, lambda *_: (stop(), sys.exit(0)))
-    try:
-        return proc.wait()
-    except KeyboardInterrupt:
-        stop()
-        return 0
+    # the job runner (huey consumers, ~7 % of a core each while idle) serves MLflow's GenAI jobs, not the runs' pages
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    started = lambda _proc: print(f"MLflow UI: http://127.0.0.1:{args.port} (tracking URI {uri}); Ctrl-C stops it", flush=True)  # noqa: E731
+    return proctree.serve(cmd, env=env, on_start=started)  # ends the whole tree, orphans included
