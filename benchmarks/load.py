@@ -9,6 +9,10 @@ augmentation) likewise. With ``--step`` (default on) it also times the real CPU 
 model (BevModule forward, loss, backward, AdamW) on one loader batch, and ``loader_vs_step`` is how many times
 faster the loader delivers samples than that step consumes them.
 
+On a dataset with checksums (``checksums.csv``; the synthetic one has them) the evaluation loader is timed a
+second time with ``loader.verify`` on (every file read compared with its CRC32): ``verify_eval_samples_per_s``
+and ``verify_eval_cpu_ms_per_sample`` beside ``eval_*`` give the cost of verification (None without checksums).
+
 JSON keys: samples_per_s, workers, eval_samples_per_s, first_batch_s, cpu_ms_per_sample (main + workers),
 cpu_bound_samples_per_s (min(cores, workers + 1) x 1000 / cpu_ms_per_sample: the rate on idle cores), batch_size, frames, cameras,
 image_size, bev_size, augment, jpeg_kb_mean, step_model, step_samples_per_s, loader_vs_step, cpu_count, load_avg_1min_before/after, preset, data.
@@ -134,6 +138,15 @@ def main(argv: list[str] | None = None) -> int:
     eval_loader = dm.dataloader_for(cfg.loader.train, train=False)
     ev = _time_loader(eval_loader, args.epochs)
     print(f"eval loader:  {ev['samples_per_s']:.1f} samples/s over {ev['samples']} samples, {ev['cpu_ms_per_sample']:.2f} CPU ms/sample")
+    vf = None
+    from bevbench.data.format import CHECKSUMS
+
+    if all((r.rdir / CHECKSUMS).is_file() for r in train_ds.routes):  # the same loader again, every read verified
+        vdm = BevDataModule(resolve(args.preset, {**overrides, "loader.verify": True}), data)
+        verify_loader = vdm.dataloader_for(cfg.loader.train, train=False)
+        vf = _time_loader(verify_loader, args.epochs)
+        print(f"eval loader, loader.verify on: {vf['samples_per_s']:.1f} samples/s, {vf['cpu_ms_per_sample']:.2f} CPU ms/sample")
+        del verify_loader
     cores = min(os.cpu_count() or 1, int(cfg.loader.workers) + 1)
 
     del train_loader, eval_loader  # stop the persistent workers before timing the model
@@ -157,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         "samples_timed": tr["samples"],
         "cpu_ms_per_sample": round(tr["cpu_ms_per_sample"], 3),
         "eval_cpu_ms_per_sample": round(ev["cpu_ms_per_sample"], 3),
+        "verify_eval_samples_per_s": round(vf["samples_per_s"], 1) if vf else None,
+        "verify_eval_cpu_ms_per_sample": round(vf["cpu_ms_per_sample"], 3) if vf else None,
         # what the measured CPU cost per sample allows on this many otherwise idle cores (main + workers)
         "cpu_bound_samples_per_s": round(cores * 1e3 / tr["cpu_ms_per_sample"], 1),
         "batch_size": cfg.loader.batch_size,
