@@ -189,9 +189,12 @@ def dataset_id(data_dir: str | Path) -> str:
 
 
 def sweep_key(cfg: Config, overrides: dict[str, Any] | None, data_id: str) -> str:
-    """Hash (16 hex) of what a sweep computes: preset, user overrides, grid, seeds, test splits, dataset."""
+    """Hash (16 hex) of what a sweep computes: preset, user overrides, the resolved config (so a changed preset
+    definition, e.g. after an upgrade, starts a new sweep instead of reusing runs made with other settings),
+    grid, seeds, test splits, dataset. Hardware and tracking keys (``NON_IDENTITY_KEYS``) are left out."""
     ident = {
         "preset": cfg.preset,
+        "config": {k: v for k, v in cfg.flat().items() if k not in NON_IDENTITY_KEYS},
         "overrides": {k: str(v) for k, v in sorted((overrides or {}).items()) if k not in NON_IDENTITY_KEYS},
         "grid": cfg.sweep.grid,
         "seeds": [int(s) for s in cfg.sweep.seeds],

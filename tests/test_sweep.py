@@ -194,6 +194,9 @@ def test_eval_splits_and_key():
     assert k != sweep_key(cfg, {"train.lr": "1e-3"}, "d")
     assert k != sweep_key(cfg, {}, "other data")
     assert k != sweep_key(resolve("quick"), {}, "d")
+    changed = resolve("smoke")
+    changed.train.pos_weights = [1.0, 5.0, 1.0]  # a preset whose definition changed (same name, no override)
+    assert k != sweep_key(changed, {}, "d")
 
 
 # ----------------------------------------------------------------------------------------------- MLflow
