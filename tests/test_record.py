@@ -414,6 +414,10 @@ def test_resume_after_lost_connection_equals_uninterrupted(tmp_path, mode, noise
         sums = fmt.read_checksums(rdir)
         assert sums and all(fmt.file_checksum(rdir / name) == entry for name, entry in sums.items())
         assert len(sums) == sum(1 for p in rdir.rglob("*") if p.is_file()) - 1  # all but checksums.csv itself
+    from bevbench.data.check import check_dataset
+
+    problems, counts = check_dataset(out, decode=False)
+    assert not problems and counts["routes_without_checksums"] == 0
     # a third run has nothing to do
     server3, results = run_job(out, cfg, spacing_m=3.0)
     assert all(r.skipped for r in results) and server3.ticks == 0 and server3.sync_history == [False]

@@ -122,6 +122,14 @@ def _read_plan(root: Path, problems: list[Problem]) -> tuple[dict[tuple[str, int
         meta = fmt.read_manifest(root)
         planned = {}
         for split in meta.get("splits", {}).values():
+            if isinstance(split, list):  # the recorder's manifest: route keys "Town01:00", frames under "routes"
+                if not all(isinstance(k, str) for k in split):  # another writer's form (synthetic): no plan to check
+                    planned = None
+                    break
+                for key in split:
+                    town, rid = key.rsplit(":", 1)
+                    planned[(town, int(rid))] = int(meta["routes"][key]["frames"])
+                continue
             for r in split.get("routes", []):
                 planned[(str(r["town"]), int(r["route"]))] = int(r["frames"])
         bev = meta.get("bev", {})
