@@ -13,7 +13,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "bevbench"
 
 #: rank of each top-level module / sub-package of bevbench; a module may import only ranks <= its own
 LAYERS = {
-    "errors": 0, "io": 0, "calibration": 0, "geometry": 0, "config": 0,
+    "errors": 0, "io": 0, "calibration": 0, "geometry": 0, "config": 0, "console": 0, "proctree": 0,
     "towns": 1,
     "render": 2,
     "data": 3, "record": 3,
