@@ -354,9 +354,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         # cores) keep the six-model quick sweep, evaluation included, within 45 minutes
         "train.max_steps": 250,
         "loader.batch_size": 4,  # official CVT batch; twice the updates of 8 in the same CPU time
-        # lane positives weighted 2: after 250 steps the 2-px lane lines are localised to about a pixel and their
-        # posterior stays under 50 %, so nothing crosses the study's fixed 0.5 threshold (docs/training.md)
-        "train.pos_weights": [1.0, 2.0, 1.0],
+        # lane positives weighted 3: after 250 steps a model cannot tell where the dashes of a broken line are (3 m
+        # paint, 6 m gap), so its lane posterior along a line is about the duty cycle, 1/3, and nothing crosses
+        # the study's fixed 0.5 threshold; weight 3 puts a 1/3 posterior above the loss's decision point (1/4)
+        "train.pos_weights": [1.0, 3.0, 1.0],
         "model.variant": "fast",  # CPU-oriented CVT: 200 x 112 inside, stride-8 taps (docs/models.md)
         # the study's BEV grid (192 x 192 at 0.2 m/px, lanes 2 px wide under the study labels): at 0.4 m/px the
         # 0.4 m lane lines were 1-px dashes and no model learned them in 250 steps (docs/training.md)
