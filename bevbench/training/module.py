@@ -84,10 +84,9 @@ class BevModule(L.LightningModule):
         probs = torch.sigmoid(logits.detach().float())  # [B,3,h,w]
         self.iou[f"{split}_iou"].update(probs, target)
         bs = target.shape[0]
-        # epoch losses are reduced over DDP ranks (best.ckpt is chosen on val/loss); a no-op in one process
-        self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, prog_bar=split != "train", sync_dist=True)
+        self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, prog_bar=split != "train")
         for i, name in enumerate(CHANNELS):
-            self.log(f"{prefix}/loss_{name}", per_channel[i], on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
+            self.log(f"{prefix}/loss_{name}", per_channel[i], on_step=False, on_epoch=True, batch_size=bs)
         return loss, probs
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
