@@ -63,6 +63,9 @@ class BevConfig:
     lane_width_m: float = 0.4  # study labels: drawn width of a lane marking (Roach: 2 px at 5 px/m)
     route_width_m: float = 3.2  # study labels: route band width (Roach: 16 px at 5 px/m)
     route_ahead_m: float = 80.0  # study labels: route band along the next 80 m (Roach: 80 route waypoints)
+    # target channels in order: the study's road, lane, route, then optionally the dynamic "vehicle" and
+    # "pedestrian" (actor footprints at the frame's time; need a dataset generated with traffic)
+    channels: list[str] = field(default_factory=lambda: ["road", "lane", "route"])
 
 
 @dataclass
@@ -92,6 +95,13 @@ class GenerateConfig:
     driver: str = "study"
     tick_s: float = 0.1  # simulation tick of the driver (the study's fixed_delta_seconds)
     parked_vehicles: bool = True
+    # moving traffic (bevbench/towns/traffic.py): vehicles per km of driving lane, pedestrians per km of
+    # sidewalk; 0 in the study presets (the study's towns are empty); the `traffic` data variant sets 20 / 20
+    vehicles_per_km: float = 0.0
+    pedestrians_per_km: float = 0.0
+    # CARLA WeatherParameters assignments forced on every route and frame (scene shifts, docs/robustness.md),
+    # e.g. ["sun_altitude_angle=-30", "cloudiness=10"] for night; empty: the seeded per-route weather
+    force_weather: list[str] = field(default_factory=list)
     jpeg_quality: int = 90
     workers: int = 2
     seed: int = 0

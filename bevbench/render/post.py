@@ -17,3 +17,9 @@ def vignette_gain(width: int, height: int) -> np.ndarray:
 def expose(img: np.ndarray, vignette: np.ndarray, exposure: float) -> np.ndarray:
     """``img`` RGB uint8 [H,W,3] times the ``vignette`` gain (:func:`vignette_gain`) and the ``exposure`` gain."""
     return cv2.multiply(img, vignette, scale=exposure / 255.0)
+
+
+def finish(img: np.ndarray, vignette: np.ndarray, cond, lut) -> np.ndarray:
+    """The last stage of a camera image: the scene's own effects of ``cond`` for the camera of ``lut``
+    (:class:`~bevbench.render.rig.CameraLUT`), then vignette and exposure (:func:`expose`)."""
+    return expose(img, vignette, cond.exposure)

@@ -58,7 +58,7 @@ from bevbench.render.ground import CameraLUT
 from bevbench.render.materials import cached_ground_pyramid, get_style, stable_seed
 from bevbench.render.objects import draw_objects
 from bevbench.render.parking import CURB_GAP_M, ROUTE_CLEARANCE_M, park_at_curb, path_clearance_mask
-from bevbench.render.post import expose, vignette_gain
+from bevbench.render.post import finish, vignette_gain
 from bevbench.render.prisms import PrismTable
 from bevbench.render.rig import Camera
 from bevbench.render.sky import Sky, horizon_colour, sky_size
@@ -176,6 +176,6 @@ class Renderer:
                          sky_horizon=self.style.sky_horizon)
             t3 = time.process_time()
             tm["objects"] += t3 - t2
-            images[lut.cam.name] = expose(img, self.vignettes[k], cond.exposure)
+            images[lut.cam.name] = finish(img, self.vignettes[k], cond, lut)
             tm["post"] += time.process_time() - t3
         return images
