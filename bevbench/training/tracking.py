@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from argparse import Namespace
 from pathlib import Path
 from typing import Any
@@ -193,7 +194,22 @@ def log_dataset(mlflow_client, run_id: str, data_dir: str | Path, frames: dict[s
                       profile=json.dumps(profile, sort_keys=True))  # MLflow's own form of a local folder source
     tags = [InputTag("mlflow.data.context", "training")]
     tags += [InputTag(f"frames.{k}", str(v)) for k, v in frames.items()] + [InputTag(f"routes.{k}", str(v)) for k, v in routes.items()]
-    mlflow_client.log_inputs(run_id, datasets=[DatasetInput(dataset, tags)])
+    _log_inputs_retrying(mlflow_client, run_id, [DatasetInput(dataset, tags)])
+
+
+def _log_inputs_retrying(mlflow_client, run_id: str, inputs: list, attempts: int = 5) -> None:
+    """``log_inputs``, retried when another process inserted the same dataset between MLflow's check and its
+    insert (two sweep workers of one experiment starting together: ``UNIQUE constraint failed: datasets...``).
+    The retry finds the row the other process wrote and only links it to this run."""
+    for attempt in range(attempts):
+        try:
+            mlflow_client.log_inputs(run_id, datasets=inputs)
+            return
+        except Exception as exc:  # RestException from a server, MlflowException or IntegrityError from sqlite
+            text = str(exc)
+            if attempt == attempts - 1 or not ("UNIQUE constraint failed" in text or "IntegrityError" in text):
+                raise
+            time.sleep(0.2 * (attempt + 1))
 
 
 def load_run_config(mlflow_client, run_id: str) -> Config:
