@@ -81,6 +81,10 @@ class TownConfig:
 class GenerateConfig:
     """Dataset generation: which towns and routes, how many frames per split, rendering options."""
 
+    # named data variant (DATA_VARIANTS, applied by resolve() before the preset's and the user's keys): "study" =
+    # the study's empty towns and 3 BEV channels | "traffic" = moving vehicles and pedestrians (20 / 20 per km) and
+    # the BEV channels road, lane, route, vehicle, pedestrian (docs/dataset.md)
+    variant: str = "study"
     train: str = "Town01:01-09"  # `town:route` lists (ranges allowed)
     val: str = "Town01:00"
     test: str = "Town02:00-09"
@@ -317,6 +321,7 @@ class Config:
                     raise BevbenchError(f"unknown config section {key!r}", field=key)
                 for k, v in value.items():
                     _set_field(section, k, v, f"{key}.{k}")
+        cfg.bev.channels = validate_channels(cfg.bev.channels)
         return cfg
 
 
@@ -334,18 +339,79 @@ MODEL_VARIANTS: dict[str, dict[str, Any]] = {
         "model.decoder_channels": [64, 32, 16],  # instead of the official 128-128-64 (the 192 x 192 stage)
     },
 }
+#: The config key naming a data variant.
+DATA_VARIANT_KEY = "generate.variant"
+#: Named data variants (docs/dataset.md): ``study`` = the study's empty towns and its three BEV channels (the
+#: defaults); ``traffic`` = moving vehicles and pedestrians, and their footprints as two more BEV channels.
+DATA_VARIANTS: dict[str, dict[str, Any]] = {
+    "study": {},
+    "traffic": {
+        "generate.vehicles_per_km": 20.0,
+        "generate.pedestrians_per_km": 20.0,
+        "bev.channels": ["road", "lane", "route", "vehicle", "pedestrian"],
+    },
+}
+#: Every variant key and its bundles, in the order resolve() applies them.
+VARIANTS: dict[str, dict[str, dict[str, Any]]] = {VARIANT_KEY: MODEL_VARIANTS, DATA_VARIANT_KEY: DATA_VARIANTS}
+
+#: The study's BEV channels (always first, in this order) and the optional dynamic ones after them (in this
+#: order; bevbench/towns/actors.py DYNAMIC_CHANNELS).
+STUDY_CHANNELS = ("road", "lane", "route")
+OPTIONAL_CHANNELS = ("vehicle", "pedestrian")
 
 
-def variant_deltas(name: str) -> dict[str, Any]:
-    """Every key any variant sets, at variant ``name``'s value (the default where ``name`` leaves it alone).
+def validate_channels(channels: Any, field: str = "bev.channels") -> list[str]:
+    """``bev.channels`` checked: exactly road, lane, route first, then any of vehicle, pedestrian (each at most
+    once, in that order). Returns it as a list of str; anything else is a :class:`BevbenchError` naming ``field``
+    and the bad entry."""
+    if isinstance(channels, str) or not isinstance(channels, (list, tuple)):
+        raise BevbenchError(f"must be a list of channel names, got {channels!r}", field=field)
+    names = [str(c) for c in channels]
+    for i, want in enumerate(STUDY_CHANNELS):
+        if i >= len(names) or names[i] != want:
+            got = repr(names[i]) if i < len(names) else "nothing"
+            raise BevbenchError(f"entry {i} is {got}, expected {want!r} (the list starts with road, lane, route)", field=field)
+    rest, allowed = names[len(STUDY_CHANNELS):], list(OPTIONAL_CHANNELS)
+    for name in rest:
+        if name not in allowed:
+            why = "repeated or out of order" if name in OPTIONAL_CHANNELS or name in STUDY_CHANNELS else "unknown channel"
+            raise BevbenchError(f"bad entry {name!r} ({why}); after road, lane, route come any of "
+                                f"{', '.join(OPTIONAL_CHANNELS)}, each at most once, in that order", field=field)
+        allowed = allowed[allowed.index(name) + 1:]
+    return names
+
+
+def per_channel(values: Any, channels: list[str], field: str) -> list[float]:
+    """A per-channel list (``train.pos_weights``, ``train.channel_weights``) for ``channels``: as given when its
+    length matches; one value is broadcast to every channel; the study's three values (length 3) with extra
+    channels give those channels 1. Any other length is a :class:`BevbenchError` naming ``field``."""
+    try:
+        vals = [float(v) for v in values]
+    except (TypeError, ValueError) as exc:
+        raise BevbenchError(f"expected a list of numbers, got {values!r}", field=field) from exc
+    n = len(channels)
+    if len(vals) == n:
+        return vals
+    if len(vals) == 1:
+        return vals * n
+    if len(vals) == len(STUDY_CHANNELS) and n > len(vals):
+        return vals + [1.0] * (n - len(vals))
+    raise BevbenchError(f"{len(vals)} values for {n} channels ({', '.join(channels)}); give one per channel, one for all, "
+                        f"or three (road, lane, route; the other channels then get 1)", field=field)
+
+
+def variant_deltas(name: str, key: str = VARIANT_KEY) -> dict[str, Any]:
+    """Every key any variant of ``key`` (``model.variant`` | ``generate.variant``) sets, at variant ``name``'s
+    value (the default where ``name`` leaves it alone).
 
     So applying a variant over a config that already has another one (a sweep entry) fully replaces it.
     """
-    if name not in MODEL_VARIANTS:
-        raise unknown_name(VARIANT_KEY, name, list(MODEL_VARIANTS))
+    bundles = VARIANTS[key]
+    if name not in bundles:
+        raise unknown_name(key, name, list(bundles))
     defaults = Config().flat()
-    touched = sorted({key for deltas in MODEL_VARIANTS.values() for key in deltas})
-    return {**{key: defaults[key] for key in touched}, **copy.deepcopy(MODEL_VARIANTS[name])}
+    touched = sorted({k for deltas in bundles.values() for k in deltas})
+    return {**{k: copy.deepcopy(defaults[k]) for k in touched}, **copy.deepcopy(bundles[name])}
 
 
 # Preset deltas from the defaults above (the defaults are the paper protocol: the study's images, architecture
@@ -450,8 +516,10 @@ def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
     (:func:`variant_deltas`), then the other keys; naming the variant ``cfg`` already has changes nothing.
     """
     cfg = copy.deepcopy(cfg)
-    if overrides.get(VARIANT_KEY) is not None and str(overrides[VARIANT_KEY]) != cfg.model.variant:
-        overrides = {**variant_deltas(str(overrides[VARIANT_KEY])), **overrides}
+    for vkey in VARIANTS:
+        section, _, name = vkey.partition(".")
+        if overrides.get(vkey) is not None and str(overrides[vkey]) != getattr(getattr(cfg, section), name):
+            overrides = {**variant_deltas(str(overrides[vkey]), vkey), **overrides}
     for key, value in overrides.items():
         if value is None:
             continue
@@ -463,19 +531,23 @@ def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
         if not name or section is None or not dataclasses.is_dataclass(section):
             raise BevbenchError("unknown config key (expected section.key)", field=key)
         _set_field(section, name, value, key)
+    cfg.bev.channels = validate_channels(cfg.bev.channels)
     return cfg
 
 
 def resolve(preset: str = "paper", overrides: dict[str, Any] | None = None) -> Config:
-    """The full config: defaults, then the model variant's deltas, then the preset's other deltas, then
-    ``overrides`` (dotted keys). The variant is ``overrides["model.variant"]``, else the preset's, else the
-    default (``study``); explicit keys, the preset's or the user's, override the variant's values."""
+    """The full config: defaults, then the variants' deltas (``model.variant``, ``generate.variant``), then the
+    preset's other deltas, then ``overrides`` (dotted keys). Each variant is the one in ``overrides``, else the
+    preset's, else the default (``study``); explicit keys, the preset's or the user's, override the variants' values."""
     if preset not in PRESETS:
         raise unknown_name("preset", preset, list(PRESETS))
     deltas, overrides = dict(PRESETS[preset]), dict(overrides or {})
-    preset_variant, user_variant = deltas.pop(VARIANT_KEY, None), overrides.pop(VARIANT_KEY, None)
-    variant = next(v for v in (user_variant, preset_variant, Config().model.variant) if v is not None)
-    cfg = apply_overrides(Config(preset=preset), {VARIANT_KEY: variant})
+    cfg = Config(preset=preset)
+    for vkey in VARIANTS:
+        section, _, name = vkey.partition(".")
+        preset_variant, user_variant = deltas.pop(vkey, None), overrides.pop(vkey, None)
+        variant = next(v for v in (user_variant, preset_variant, getattr(getattr(Config(), section), name)) if v is not None)
+        cfg = apply_overrides(cfg, {vkey: variant})
     cfg = apply_overrides(cfg, deltas)
     return apply_overrides(cfg, overrides)
 
