@@ -3,7 +3,8 @@
 Checks: the manifest; per planned route the calibration (shapes, NaN/inf, rigid E, sizes), the index
 (columns, NaN poses, segment labels, unique frames) and its frame count against the manifest's plan; per frame
 every file exists, is complete (JPEG ends with FFD9, PNG with its IEND chunk), decodes, and has the size the
-calibration / BEV grid says; files no index row refers to, and stray temp files of a killed run. With
+calibration / BEV grid says (on a dataset storing more than three BEV channels, the manifest's ``bev_channels``,
+each frame's ``bev_extra`` PNG too: grey, at most the bits of the stored extra channels); files no index row refers to, and stray temp files of a killed run. With
 ``verify`` (default) every file of a route that has ``checksums.csv`` must have the size and CRC32 recorded
 there when it was written: this catches bit rot and bad copies that still decode. Routes without checksums
 (datasets written before they existed) are counted, not failed; :func:`add_checksums` records them.
@@ -91,7 +92,7 @@ def check_dataset(root: str | Path, *, decode: bool = True, verify: bool = True,
         raise BevbenchError("dataset folder not found", path=root)
     problems: list[Problem] = []
     counts = {"routes": 0, "frames": 0, "files": 0, "verified_files": 0, "routes_with_checksums": 0, "routes_without_checksums": 0}
-    planned, bev_shape = _read_plan(root, problems)
+    planned, bev_shape, extra = _read_plan(root, problems)
     for p in root.glob(".*.tmp"):
         problems.append(Problem(str(p), "stray temp file (interrupted write?)"))
 
@@ -108,18 +109,21 @@ def check_dataset(root: str | Path, *, decode: bool = True, verify: bool = True,
             if not rdir.is_dir():
                 problems.append(Problem(str(rdir), "missing route folder (planned in dataset.json)"))
                 continue
-            problems.extend(_check_route(rdir, planned.get((town, rid)) if planned else None, bev_shape, decode, counts, verify))
+            problems.extend(_check_route(rdir, planned.get((town, rid)) if planned else None, bev_shape, decode, counts, verify, extra))
             if bar:
                 bar.advance(task)
     return problems, counts
 
 
-def _read_plan(root: Path, problems: list[Problem]) -> tuple[dict[tuple[str, int], int] | None, tuple[int, int] | None]:
-    """The manifest's planned frames per (town, route) and its BEV grid (h, w); a bad manifest is a problem."""
+def _read_plan(root: Path, problems: list[Problem]) -> tuple[dict[tuple[str, int], int] | None, tuple[int, int] | None, int]:
+    """The manifest's planned frames per (town, route), its BEV grid (h, w) and how many BEV channels it stores
+    after road, lane, route (in each frame's bev_extra PNG); a bad manifest is a problem."""
     planned: dict[tuple[str, int], int] | None = None
     bev_shape = None
+    extra = 0
     try:
         meta = fmt.read_manifest(root)
+        extra = len(fmt.manifest_bev_channels(meta, root / fmt.MANIFEST)) - len(fmt.CHANNELS)
         planned = {}
         for split in meta.get("splits", {}).values():
             if isinstance(split, list):  # the recorder's manifest: route keys "Town01:00", frames under "routes"
@@ -139,7 +143,7 @@ def _read_plan(root: Path, problems: list[Problem]) -> tuple[dict[tuple[str, int
         problems.append(Problem(str(root / fmt.MANIFEST), _msg(exc)))
     except (KeyError, TypeError, ValueError) as exc:
         problems.append(Problem(str(root / fmt.MANIFEST), f"malformed splits/bev section ({exc})"))
-    return planned, bev_shape
+    return planned, bev_shape, extra
 
 
 def add_checksums(root: str | Path, *, progress: bool = False) -> tuple[list[Path], list[Problem]]:
@@ -151,7 +155,7 @@ def add_checksums(root: str | Path, *, progress: bool = False) -> tuple[list[Pat
     if not root.is_dir():
         raise BevbenchError("dataset folder not found", path=root)
     problems: list[Problem] = []
-    planned, bev_shape = _read_plan(root, problems)
+    planned, bev_shape, extra = _read_plan(root, problems)
     if problems:
         return [], problems
     todo = [fmt.route_dir(root, t, r) for t, r in fmt.list_routes(root)]
@@ -161,11 +165,11 @@ def add_checksums(root: str | Path, *, progress: bool = False) -> tuple[list[Pat
         task = bar.add_task("adding checksums", total=len(todo)) if bar else None
         for rdir in todo:
             key = (rdir.parent.name, int(rdir.name.split("_", 1)[1]))
-            found = _check_route(rdir, (planned or {}).get(key), bev_shape, True, defaultdict(int), False)
+            found = _check_route(rdir, (planned or {}).get(key), bev_shape, True, defaultdict(int), False, extra)
             problems.extend(found)
             if not found:
                 cameras = list(fmt.read_calibration(rdir))
-                names = [fmt.CALIBRATION, fmt.INDEX] + [r for f in fmt.read_index(rdir)["frame"] for r in fmt.frame_relpaths(cameras, int(f))]
+                names = [fmt.CALIBRATION, fmt.INDEX] + [r for f in fmt.read_index(rdir)["frame"] for r in fmt.frame_relpaths(cameras, int(f), bev_extra=extra > 0)]
                 fmt.write_checksums(rdir, {n: fmt.file_checksum(rdir / n) for n in names})
                 sealed.append(rdir)
             if bar:
@@ -173,7 +177,8 @@ def add_checksums(root: str | Path, *, progress: bool = False) -> tuple[list[Pat
     return sealed, problems
 
 
-def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool, counts: dict[str, int], verify: bool = True) -> list[Problem]:
+def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool, counts: dict[str, int], verify: bool = True,
+                 extra: int = 0) -> list[Problem]:
     out: list[Problem] = []
     for p in rdir.rglob(".*.tmp"):
         out.append(Problem(str(p), "stray temp file (interrupted write?)"))
@@ -217,12 +222,17 @@ def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool
             err = _check_image(path, "jpg", (c["height"], c["width"], 3), decode, sums, path.relative_to(rdir).as_posix())
             if err:
                 out.append(Problem(str(path), err))
-        for path, shape in ((fmt.bev_path(rdir, f), (bev_shape + (3,)) if bev_shape else None), (fmt.trajectory_path(rdir, f), bev_shape)):
+        rasters = [(fmt.bev_path(rdir, f), (bev_shape + (3,)) if bev_shape else None), (fmt.trajectory_path(rdir, f), bev_shape)]
+        if extra:
+            rasters.append((fmt.bev_extra_path(rdir, f), bev_shape))
+        for path, shape in rasters:
             expected.add(path)
             if shape is None:  # no manifest: take the shape from the first file
                 img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
                 shape = img.shape if img is not None else (0,)
             err = _check_image(path, "png", tuple(shape), decode, sums, path.relative_to(rdir).as_posix())
+            if not err and decode and extra and path.parent.name == fmt.BEV_EXTRA:
+                err = _check_bits(path, extra)
             if err:
                 out.append(Problem(str(path), err))
     if sums is not None:  # every expected file without a problem matched its checksum
@@ -235,6 +245,17 @@ def _check_route(rdir: Path, planned_frames: int | None, bev_shape, decode: bool
             out.append(Problem(str(path), "file not referenced by index.csv / calibration.json"))
     counts["files"] += len(expected)
     return out
+
+
+def _check_bits(path: Path, extra: int) -> str | None:
+    """None when the bit-packed PNG sets only bits of the ``extra`` stored channels; else the problem."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint8 or img.ndim != 2:
+        return "bev_extra PNG is not a grey 8-bit image"
+    stray = int(np.bitwise_or.reduce(img, axis=None)) >> extra
+    if stray:
+        return f"bits above the {extra} stored extra channel(s) are set (dataset.json bev_channels)"
+    return None
 
 
 def _msg(exc: BevbenchError) -> str:

@@ -95,7 +95,8 @@ class BevDataModule(L.LightningDataModule):
     """Train / val / test loaders from ``cfg.loader`` over the dataset at ``data_dir`` (module docstring).
 
     Uses ``cfg.loader`` (splits, cameras / camera_names, image_height / image_width, batch_size, workers,
-    augment, resample, skip_bad, verify), ``cfg.bev`` (must match the dataset's grid) and ``cfg.train.seed``.
+    augment, resample, skip_bad, verify), ``cfg.bev`` (must match the dataset's grid; ``bev.channels`` must be
+    stored in it) and ``cfg.train.seed``.
     """
 
     def __init__(self, cfg: Config, data_dir: str | Path):
@@ -134,6 +135,7 @@ class BevDataModule(L.LightningDataModule):
         if not isinstance(bev, dict):
             raise BevbenchError("missing bev grid", path=path, field="bev")
         b = self.cfg.bev
+        fmt.require_channels(fmt.manifest_bev_channels(manifest, path), b.channels, path)
         for key, want in (("height", b.height), ("width", b.width), ("resolution", b.resolution), ("ego_offset_px", b.ego_offset_px)):
             have = bev.get(key)
             if not isinstance(have, (int, float)) or not math.isclose(float(have), float(want), rel_tol=1e-6, abs_tol=1e-9):
@@ -167,7 +169,7 @@ class BevDataModule(L.LightningDataModule):
         parts = [
             RouteDataset(
                 self.data_dir, t, r, self.cameras, self.image_size, transform=transform, skip_bad=self.cfg.loader.skip_bad, manifest=manifest, raw=True,
-                verify=self.cfg.loader.verify,
+                verify=self.cfg.loader.verify, channels=self.cfg.bev.channels,
             )
             for t, r in routes
         ]

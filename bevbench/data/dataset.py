@@ -6,7 +6,7 @@ A sample is the dict of DESIGN.md for one frame::
     intrinsics  float32 [N,3,3]    K of each camera at the loaded size (H, W) (rescaled from the stored size)
     extrinsics  float32 [N,4,4]    E camera-to-ego (CARLA Transform.get_matrix)
     trajectory  float32 [1,h,w]    sparse route raster {0,1}
-    bev         float32 [3,h,w]    targets {0,1}: road, lane, route
+    bev         float32 [C,h,w]    targets {0,1}: the ``channels`` asked for (default road, lane, route)
     town str, route int, frame int, segment str
 
 :func:`collate_batch` stacks samples into the batch dict (metadata as lists). Inside the DataModule the
@@ -118,6 +118,8 @@ class RouteDataset(torch.utils.data.Dataset):
         verify: compare every file read with the route's ``checksums.csv`` (``loader.verify``); a route without
             checksums (older dataset) is read unverified, with one warning.
         manifest: the already-read ``dataset.json`` (read from ``root`` when ``None``).
+        channels: BEV target channels in order (``bev.channels``; default road, lane, route); each must be in the
+            manifest's ``bev_channels`` (one-line error naming dataset.json otherwise).
         raw: return images, bev and trajectory as uint8 (images [N,H,W,3] RGB as decoded, rasters {0,1}) and leave
             :func:`finalize_batch` to the consumer: what the DataModule's workers do, so that 4x fewer bytes
             cross process boundaries; the DataModule's loaders finalise once per batch.
@@ -136,6 +138,7 @@ class RouteDataset(torch.utils.data.Dataset):
         manifest: dict[str, Any] | None = None,
         raw: bool = False,
         verify: bool = False,
+        channels=None,
     ):
         self.root = Path(root)
         self.town = str(town)
@@ -158,6 +161,11 @@ class RouteDataset(torch.utils.data.Dataset):
 
         manifest = fmt.read_manifest(self.root) if manifest is None else manifest
         self.bev_hw = _manifest_bev_hw(manifest, self.root / fmt.MANIFEST)
+        self.channels = list(fmt.CHANNELS if channels is None else channels)
+        self.stored_channels = fmt.manifest_bev_channels(manifest, self.root / fmt.MANIFEST)
+        fmt.require_channels(self.stored_channels, self.channels, self.root / fmt.MANIFEST)
+        #: the extra-channel PNG is read only when a channel after road, lane, route is asked for
+        self.read_extra = any(self.stored_channels.index(c) >= 3 for c in self.channels)
 
         self.calib_path = self.rdir / fmt.CALIBRATION
         calib = fmt.read_calibration(self.rdir)
@@ -196,7 +204,8 @@ class RouteDataset(torch.utils.data.Dataset):
     # ------------------------------------------------------------------------------------------- checks
     def _frame_files(self, frame: int) -> list[Path]:
         files = [fmt.image_path(self.rdir, c, frame) for c in self.cameras]
-        return files + [fmt.bev_path(self.rdir, frame), fmt.trajectory_path(self.rdir, frame)]
+        files += [fmt.bev_path(self.rdir, frame), fmt.trajectory_path(self.rdir, frame)]
+        return files + [fmt.bev_extra_path(self.rdir, frame)] if self.read_extra else files
 
     def _check_files(self, frames: np.ndarray, sums: dict[str, tuple[int, str]] | None = None) -> np.ndarray:
         """bool [F]: every file of the frame exists and is non-empty (one stat per file); with ``sums`` every
@@ -237,7 +246,7 @@ class RouteDataset(torch.utils.data.Dataset):
         return len(self.frames)
 
     def _read(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Decode frame ``i``: (RGB uint8 [N,H,W,3] at the loaded size, bev bool [3,h,w], trajectory bool [h,w])."""
+        """Decode frame ``i``: (RGB uint8 [N,H,W,3] at the loaded size, bev bool [C,h,w], trajectory bool [h,w])."""
         frame = self.frames[i]
         H, W = self.image_size
         images = np.empty((len(self.cameras), H, W, 3), np.uint8)  # [N,H,W,3]
@@ -262,10 +271,20 @@ class RouteDataset(torch.utils.data.Dataset):
         bev_rgb = _decode(bev_file, cv2.IMREAD_COLOR_RGB, sums, f"bev/{frame:06d}.png")  # [h,w,3] R, G, B = road, lane, route
         traj_file = fmt.trajectory_path(self.rdir, frame)
         traj = _decode(traj_file, cv2.IMREAD_GRAYSCALE, sums, f"trajectory/{frame:06d}.png")  # [h,w]
-        for path, arr in ((bev_file, bev_rgb), (traj_file, traj)):
+        rasters = [(bev_file, bev_rgb), (traj_file, traj)]
+        packed = None
+        if self.read_extra:
+            extra_file = fmt.bev_extra_path(self.rdir, frame)
+            packed = _decode(extra_file, cv2.IMREAD_UNCHANGED, sums, f"{fmt.BEV_EXTRA}/{frame:06d}.png")  # [h,w] bit-packed
+            rasters.append((extra_file, packed))
+        for path, arr in rasters:
             if arr.shape[:2] != (h, w):
                 raise BevbenchError(f"raster is {arr.shape[1]}x{arr.shape[0]}, dataset.json bev grid is {w}x{h}", path=path)
-        return images, bev_rgb.transpose(2, 0, 1) > 127, traj > 127
+        base = bev_rgb.transpose(2, 0, 1) > 127  # [3,h,w] road, lane, route
+        if self.channels == list(fmt.CHANNELS):
+            return images, base, traj > 127
+        bev = fmt.select_channels(base.view(np.uint8), packed, self.stored_channels, self.channels) > 0  # [C,h,w]
+        return images, bev, traj > 127
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         if i < 0:
@@ -297,7 +316,7 @@ class RouteDataset(torch.utils.data.Dataset):
             "intrinsics": self.intrinsics.clone(),  # [N,3,3]
             "extrinsics": self.extrinsics.clone(),  # [N,4,4]
             "trajectory": torch.from_numpy(traj.view(np.uint8)).unsqueeze(0),  # [1,h,w] uint8 {0,1}
-            "bev": torch.from_numpy(np.ascontiguousarray(bev).view(np.uint8)),  # [3,h,w] uint8 {0,1}
+            "bev": torch.from_numpy(np.ascontiguousarray(bev).view(np.uint8)),  # [C,h,w] uint8 {0,1}
             "town": self.town,
             "route": self.route_id,
             "frame": int(self.frames[i]),
@@ -335,7 +354,7 @@ def _stack(tensors: list[torch.Tensor]) -> torch.Tensor:
 
 def collate_batch(samples: list[dict[str, Any]]) -> dict[str, Any]:
     """Samples -> batch dict: images [B,N,3,H,W], intrinsics [B,N,3,3], extrinsics [B,N,4,4],
-    trajectory [B,1,h,w], bev [B,3,h,w] (stacked, dtype kept); town, route, frame, segment as lists."""
+    trajectory [B,1,h,w], bev [B,C,h,w] (stacked, dtype kept); town, route, frame, segment as lists."""
     batch: dict[str, Any] = {k: _stack([s[k] for s in samples]) for k in TENSOR_KEYS}
     for k in META_KEYS:
         batch[k] = [s[k] for s in samples]

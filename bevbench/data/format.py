@@ -12,10 +12,12 @@ Layout::
         index.csv                         one row per frame (INDEX_COLUMNS); written last = the route is complete
         images/<camera>/<frame:06d>.jpg   RGB camera image
         bev/<frame:06d>.png               BEV targets: PNG channels R, G, B = road, lane, route (0 or 255)
+        bev_extra/<frame:06d>.png         only with more than 3 stored channels: grey uint8 PNG, bit k = channel 3+k
         trajectory/<frame:06d>.png        sparse-trajectory raster, grey 0 or 255
 
-In memory: images are RGB uint8 [H,W,3]; BEV targets uint8 {0,1} [3,h,w] (road, lane, route); the
-trajectory uint8 {0,1} [h,w].
+The manifest's ``bev_channels`` lists the stored channels in order (:func:`bev_channels_meta`; a manifest without
+it stores the study's three). In memory: images are RGB uint8 [H,W,3]; BEV targets uint8 {0,1} [C,h,w] (road,
+lane, route, then the optional vehicle, pedestrian); the trajectory uint8 {0,1} [h,w].
 """
 from __future__ import annotations
 
@@ -41,7 +43,13 @@ INDEX = "index.csv"
 #: route folder, ``/``-separated), ``bytes`` and ``crc32`` (8 hex digits) of the bytes the writer wrote.
 CHECKSUMS = "checksums.csv"
 CHECKSUM_COLUMNS = ("file", "bytes", "crc32")
+#: The study's three BEV channels, always the first three stored (in the bev PNG's R, G, B).
 CHANNELS = ("road", "lane", "route")
+#: Manifest key listing the stored BEV channels (absent: CHANNELS).
+BEV_CHANNELS_KEY = "bev_channels"
+#: Folder of the channels after the first three (bit-packed, at most 8 of them).
+BEV_EXTRA = "bev_extra"
+MAX_EXTRA_CHANNELS = 8
 SEGMENTS = ("straight", "turn", "junction")
 #: Per-frame columns of index.csv: frame number, ego pose in the world (CARLA: metres, degrees), distance along
 #: the route (metres), segment label (SEGMENTS).
@@ -65,6 +73,11 @@ def image_path(rdir: str | Path, camera: str, frame: int) -> Path:
 
 def bev_path(rdir: str | Path, frame: int) -> Path:
     return Path(rdir) / "bev" / f"{int(frame):06d}.png"
+
+
+def bev_extra_path(rdir: str | Path, frame: int) -> Path:
+    """``bev_extra/<frame:06d>.png``: the channels after road, lane, route (bit-packed)."""
+    return Path(rdir) / BEV_EXTRA / f"{int(frame):06d}.png"
 
 
 def trajectory_path(rdir: str | Path, frame: int) -> Path:
@@ -97,6 +110,25 @@ def encode_bev(bev: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def encode_bev_extra(extra: np.ndarray) -> bytes:
+    """Channels 4.. of the BEV targets [K,h,w] (bool or {0,1}, 1 <= K <= 8) -> one grey uint8 PNG whose bit k is
+    channel k (lossless)."""
+    extra = np.asarray(extra)
+    if extra.ndim != 3 or not 1 <= extra.shape[0] <= MAX_EXTRA_CHANNELS:
+        raise ValueError(f"extra bev channels must be [K,h,w] with 1 <= K <= {MAX_EXTRA_CHANNELS}, got {extra.shape}")
+    bits = (extra > 0).astype(np.uint8) << np.arange(extra.shape[0], dtype=np.uint8)[:, None, None]  # [K,h,w]
+    packed = np.bitwise_or.reduce(bits, axis=0)  # [h,w] uint8
+    ok, buf = cv2.imencode(".png", packed, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_bev_extra(packed: np.ndarray, k: int) -> np.ndarray:
+    """Bit-packed grey [h,w] uint8 -> channel ``k`` (0 = the first channel after route) as uint8 {0,1} [h,w]."""
+    return (np.asarray(packed, np.uint8) >> np.uint8(k)) & np.uint8(1)
+
+
 def encode_trajectory(traj: np.ndarray) -> bytes:
     """Trajectory raster [h,w] (bool or {0,1}) -> grey PNG bytes."""
     ok, buf = cv2.imencode(".png", (np.asarray(traj) > 0).astype(np.uint8) * 255, [cv2.IMWRITE_PNG_COMPRESSION, 3])
@@ -115,10 +147,18 @@ def write_frame(
     checksums: dict[str, tuple[int, str]] | None = None,
 ) -> int:
     """Write one frame's files atomically. Returns the bytes written. ``checksums`` (a dict) receives
-    ``{path relative to rdir: (bytes, crc32)}`` of each file, computed from the bytes written."""
+    ``{path relative to rdir: (bytes, crc32)}`` of each file, computed from the bytes written.
+
+    ``bev`` is [C,h,w] with C >= 3 in the dataset's ``bev_channels`` order: the first three go to the bev PNG (as
+    ever), channels 4.. to ``bev_extra/<frame>.png`` (bit-packed; :func:`encode_bev_extra`)."""
     total = 0
+    bev = np.asarray(bev)
+    if bev.ndim != 3 or bev.shape[0] < 3:
+        raise ValueError(f"bev must be [C,h,w] with C >= 3, got {bev.shape}")
     files = [(image_path(rdir, cam, frame), encode_image(rgb, jpeg_quality)) for cam, rgb in images.items()]
-    files += [(bev_path(rdir, frame), encode_bev(bev)), (trajectory_path(rdir, frame), encode_trajectory(trajectory))]
+    files += [(bev_path(rdir, frame), encode_bev(bev[:3])), (trajectory_path(rdir, frame), encode_trajectory(trajectory))]
+    if bev.shape[0] > 3:
+        files.append((bev_extra_path(rdir, frame), encode_bev_extra(bev[3:])))
     for path, data in files:
         atomic_write_bytes(path, data)
         total += len(data)
@@ -143,9 +183,11 @@ def file_checksum(path: str | Path) -> tuple[int, str]:
     return checksum_entry(Path(path).read_bytes())
 
 
-def frame_relpaths(cameras, frame: int) -> list[str]:
-    """A frame's files relative to its route folder (images per camera, bev, trajectory)."""
-    return [image_path("", c, frame).as_posix() for c in cameras] + [bev_path("", frame).as_posix(), trajectory_path("", frame).as_posix()]
+def frame_relpaths(cameras, frame: int, bev_extra: bool = False) -> list[str]:
+    """A frame's files relative to its route folder (images per camera, bev, trajectory, and with ``bev_extra``,
+    i.e. a dataset storing more than 3 BEV channels, the extra-channel PNG)."""
+    out = [image_path("", c, frame).as_posix() for c in cameras] + [bev_path("", frame).as_posix(), trajectory_path("", frame).as_posix()]
+    return out + [bev_extra_path("", frame).as_posix()] if bev_extra else out
 
 
 def read_checksums(rdir: str | Path) -> dict[str, tuple[int, str]] | None:
@@ -191,10 +233,71 @@ def read_image(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(_imread(Path(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
-def read_bev(path: str | Path) -> np.ndarray:
-    """BEV PNG -> uint8 {0,1} [3,h,w] (road, lane, route)."""
-    rgb = cv2.cvtColor(_imread(Path(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    return np.ascontiguousarray(np.moveaxis(rgb > 127, -1, 0).astype(np.uint8))
+def read_bev(path: str | Path, channels=None, stored=None) -> np.ndarray:
+    """BEV PNG ``DIR/<town>/route_XX/bev/<frame>.png`` -> uint8 {0,1} [C,h,w] of ``channels`` (default: road,
+    lane, route), in that order. Channels after the first three come from the frame's ``bev_extra`` PNG;
+    ``stored`` is the dataset's stored channel list (default: read from its ``dataset.json``, three folders up).
+    A channel the dataset does not store is a one-line :class:`BevbenchError` naming dataset.json."""
+    path = Path(path)
+    channels = list(CHANNELS if channels is None else channels)
+    rgb = cv2.cvtColor(_imread(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    base = np.moveaxis(rgb > 127, -1, 0).astype(np.uint8)  # [3,h,w]
+    if channels == list(CHANNELS):
+        return np.ascontiguousarray(base)
+    if stored is None:
+        root = path.parent.parent.parent.parent
+        stored = manifest_bev_channels(read_manifest(root), root / MANIFEST)
+    require_channels(stored, channels, path.parent.parent.parent.parent / MANIFEST)
+    packed = _imread(path.parent.parent / BEV_EXTRA / path.name, cv2.IMREAD_UNCHANGED) if len(stored) > 3 else None
+    return np.ascontiguousarray(select_channels(base, packed, stored, channels))
+
+
+def select_channels(base: np.ndarray, packed: np.ndarray | None, stored, channels) -> np.ndarray:
+    """The ``channels`` (names) of a frame as uint8 {0,1} [C,h,w]: ``base`` is road, lane, route {0,1} [3,h,w],
+    ``packed`` the bit-packed extra PNG [h,w] (None when ``stored`` has only three channels)."""
+    stored = list(stored)
+    out = []
+    for name in channels:
+        i = stored.index(name)
+        out.append(base[i] if i < 3 else decode_bev_extra(packed, i - 3))  # [h,w]
+    return np.stack(out).astype(np.uint8, copy=False)  # [C,h,w]
+
+
+def bev_channels_meta(channels) -> dict[str, list[str]]:
+    """The manifest entry recording the stored BEV channels (merge it into ``write_manifest``'s meta):
+    ``{"bev_channels": [...]}``; the list is validated like ``bev.channels``."""
+    from bevbench.config import validate_channels
+
+    return {BEV_CHANNELS_KEY: validate_channels(list(channels), field=BEV_CHANNELS_KEY)}
+
+
+def manifest_bev_channels(meta: dict[str, Any], path: str | Path = MANIFEST) -> list[str]:
+    """The stored BEV channels of a manifest: its ``bev_channels``, else its ``bev.channels``, else the study's
+    three (datasets written before the optional channels existed). A malformed list is a BevbenchError."""
+    from bevbench.config import validate_channels
+
+    bev = meta.get("bev") if isinstance(meta.get("bev"), dict) else {}
+    if BEV_CHANNELS_KEY in meta:
+        value, field = meta[BEV_CHANNELS_KEY], BEV_CHANNELS_KEY
+    elif "channels" in bev:
+        value, field = bev["channels"], "bev.channels"
+    else:
+        return list(CHANNELS)
+    try:
+        return validate_channels(value, field=field)
+    except BevbenchError as exc:
+        raise BevbenchError(str(exc), path=path) from None
+
+
+def require_channels(stored, wanted, path: str | Path = MANIFEST) -> None:
+    """Every channel of ``wanted`` must be in ``stored`` (the dataset's ``bev_channels``); else a one-line
+    :class:`BevbenchError` naming the manifest, the missing channels and what the dataset has."""
+    missing = [c for c in wanted if c not in stored]
+    if missing:
+        raise BevbenchError(
+            f"the dataset does not store BEV channel(s) {', '.join(missing)} (its {BEV_CHANNELS_KEY} is {', '.join(stored)}); "
+            "generate it with them (e.g. --set generate.variant=traffic) or drop them from bev.channels",
+            path=path, field=BEV_CHANNELS_KEY)
 
 
 def read_trajectory(path: str | Path) -> np.ndarray:

@@ -3,7 +3,8 @@
 Images are smooth multi-scale noise plus a vertical gradient, cropped from a per-camera canvas at a moving
 offset, so JPEG sizes are realistic (about 14 KB at 256 x 144, quality 90) and consecutive frames differ. BEV
 targets are a curved road band with lane lines and a route strip; the trajectory raster has sparse discs along
-the route. Calibration is the real rig's (``config.default_rig``): K from FOV, E from the CARLA pose.
+the route. With ``bev.channels`` holding ``vehicle`` / ``pedestrian`` the frames carry those channels too: boxes
+moving along the road (vehicles) and beside it (pedestrians). Calibration is the real rig's (``config.default_rig``): K from FOV, E from the CARLA pose.
 """
 from __future__ import annotations
 
@@ -48,6 +49,29 @@ def synthetic_bev(h: int, w: int, t: float) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([road, lane, route]), traj
 
 
+def synthetic_actors(h: int, w: int, t: float, channels: Sequence[str]) -> np.ndarray:
+    """The dynamic channels of ``channels`` (those after road, lane, route) uint8 {0,1} [K,h,w] for time ``t``:
+    vehicles are boxes moving along the road of :func:`synthetic_bev`, pedestrians small boxes beside it."""
+    rows = np.arange(h)
+    centre = w / 2 + (w / 6) * np.sin(t + rows / h * np.pi)  # same road as synthetic_bev
+    half = w / 8
+    out = []
+    for name in list(channels)[3:]:
+        m = np.zeros((h, w), np.uint8)
+        if name == "vehicle":
+            size = (max(2, w // 24), max(3, h // 10))  # half width, half length (px)
+            offsets, side = (0.15, 0.55), -half / 2
+        else:
+            size = (max(1, w // 64), max(1, h // 64))
+            offsets, side = (0.3, 0.8), half * 1.4
+        for off in offsets:
+            r = int(((off + 0.07 * t) % 1.0) * (h - 1))
+            cx = int(centre[r] + side)
+            cv2.rectangle(m, (cx - size[0], r - size[1]), (cx + size[0], r + size[1]), 1, -1)
+        out.append(m)
+    return np.stack(out) if out else np.zeros((0, h, w), np.uint8)
+
+
 def rig_calibration(rig: Sequence[CameraConfig]) -> dict[str, dict]:
     """calibration.json entries for a rig (K at each camera's own width x height, E camera-to-ego)."""
     return {
@@ -72,6 +96,8 @@ def write_synthetic_dataset(
 ) -> Path:
     """Write a complete format-v1 dataset (manifest, per route calibration, frames, index). Returns ``root``.
 
+    The frames store the BEV channels ``bev.channels`` (the manifest's ``bev_channels``).
+
     ``segments`` gives the label of frame k (cycled); default all ``straight``. ``images`` (camera ->
     RGB uint8 [H,W,3]) replaces the noise crops with fixed images on every frame (tests).
     """
@@ -86,6 +112,7 @@ def write_synthetic_dataset(
         {
             "source": "synthetic",
             "bev": {"height": bev.height, "width": bev.width, "resolution": bev.resolution, "ego_offset_px": bev.ego_offset_px},
+            **(fmt.bev_channels_meta(bev.channels) if list(bev.channels) != list(fmt.CHANNELS) else {}),  # absent: the three
             "rig": [vars(c).copy() for c in rig],
             "splits": {"synthetic": [[t, int(r)] for t, r in routes]},
         },
@@ -105,6 +132,8 @@ def write_synthetic_dataset(
             else:
                 frame_images = images
             b, traj = synthetic_bev(bev.height, bev.width, 0.3 * k + rid)
+            if len(bev.channels) > 3:
+                b = np.concatenate([b, synthetic_actors(bev.height, bev.width, 0.3 * k + rid, bev.channels)])  # [C,h,w]
             fmt.write_frame(rdir, k, frame_images, b, traj, jpeg_quality=jpeg_quality, checksums=sums)
             rows.append({"frame": k, "x": float(k), "y": 0.0, "z": 0.0, "pitch": 0.0, "yaw": 0.0, "roll": 0.0, "s_m": float(k), "segment": labels[k % len(labels)]})
         fmt.write_index(rdir, pd.DataFrame(rows), checksums=sums)
