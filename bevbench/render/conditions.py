@@ -23,6 +23,29 @@ differ by a fraction of a degree and a percent, a 100-200 s route sees the sun m
 clouds and fog by tens of percent. Cloudiness and fog are quantised along the route (steps of
 :data:`CLOUD_STEP` and of :data:`FOG_STEP` in log fog, counted from the route's base, far below what a frame
 shows) so that the renderer's per-(fog, haze colour) ground haze weights are reused over runs of frames.
+
+Forced weather (scene shifts, ``generate.force_weather``)
+---------------------------------------------------------
+``conditions_for(..., force=[...])`` applies CARLA ``WeatherParameters`` assignments (``"key=value"``, keys of
+:data:`FORCE_KEYS`, checked by :func:`parse_force_weather`) to every frame, after the route's draw and drift:
+the keys given replace those quantities, the others keep the route's values. Unlike a route's ``<weather>``
+block they reach beyond the study's range:
+
+* ``sun_altitude_angle`` below the horizon is kept (no clip at 8 degrees): the sun no longer lights anything
+  (ambient light only), the final image gain falls with the altitude (``Conditions.night_gain`` =
+  :func:`daylight`: 1 at +8 degrees down to :data:`NIGHT_GAIN` at -12 and below, applied in post-processing
+  on the full image so that the dark scene keeps its detail) and the ego's headlights light the ground ahead
+  (``Conditions.headlights``; both drawn by :mod:`bevbench.render.night`);
+* ``fog_density`` d maps to a haze extinction of ``0.0025 * 60 ** (d / 100)`` per metre (d = 80: 0.066 per
+  metre, 95 % haze at 45 m; d = 100: 0.15, 20 m) and greys the sky (cloudiness at least min(1, 1.2 d / 100) unless
+  ``cloudiness`` is forced too); ``fog_distance`` and ``fog_falloff`` are accepted but the renderer's haze
+  starts at the camera;
+* ``precipitation`` p darkens the scene (brightness x (1 - 0.35 p / 100)), adds a little haze and rain streaks
+  (``Conditions.rain``, drawn by :mod:`bevbench.render.rain`, seeded per frame by ``Conditions.frame_seed``;
+  ``wind_intensity`` slants them); ``wetness`` / ``precipitation_deposits`` set the wet road as for a route.
+
+The remaining CARLA keys (scattering, dust) are accepted and have no effect. Without ``force`` nothing of this
+runs: the conditions, and so the images, are exactly those of the seeded draw.
 """
 from __future__ import annotations
 
@@ -32,6 +55,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from bevbench.errors import BevbenchError
 from bevbench.render.materials import stable_seed
 
 SUN_AZIMUTH_RATE = 0.25  # degrees per second of driving (CARLA's dynamic weather at speed factor 1)
@@ -41,6 +65,22 @@ DRIFT_AMPLITUDE = {"sun_elevation": 25.0, "cloudiness": 0.5, "fog": 0.8, "wetnes
 CLOUD_STEP = 0.02  # drifting cloudiness moves in steps of this from the route's base
 FOG_STEP = 0.02  # drifting fog moves in steps of this in log fog (2 %) from the route's base
 FOG_RANGE = (0.0015, 0.045)  # per metre, bounds of drifting fog
+#: CARLA WeatherParameters keys ``generate.force_weather`` accepts, with their (min, max) ranges
+FORCE_KEYS = {
+    "cloudiness": (0.0, 100.0), "precipitation": (0.0, 100.0), "precipitation_deposits": (0.0, 100.0),
+    "wind_intensity": (0.0, 100.0), "sun_azimuth_angle": (-360.0, 360.0), "sun_altitude_angle": (-90.0, 90.0),
+    "fog_density": (0.0, 100.0), "fog_distance": (0.0, math.inf), "fog_falloff": (0.0, math.inf),
+    "wetness": (0.0, 100.0), "scattering_intensity": (0.0, math.inf), "mie_scattering_scale": (0.0, math.inf),
+    "rayleigh_scattering_scale": (0.0, math.inf), "dust_storm": (0.0, 100.0),
+}
+NIGHT_GAIN = 0.1  # image gain under a sun 12 degrees or more below the horizon (moon and sky glow)
+FORCE_FIELD = "generate.force_weather"
+#: the robustness benchmark's rendered scene shifts: ``generate.force_weather`` of each (docs/robustness.md)
+SCENE_SHIFTS = {
+    "night": ("sun_altitude_angle=-30", "cloudiness=10"),
+    "heavy-fog": ("fog_density=80", "fog_distance=5"),
+    "rain": ("precipitation=90", "precipitation_deposits=80", "wetness=90", "cloudiness=90"),
+}
 
 
 @dataclass(frozen=True)
@@ -59,6 +99,11 @@ class Conditions:
     fog: float = 0.004
     wetness: float = 0.0
     exposure: float = 1.0
+    night_gain: float = 1.0  # gain of the ambient-lit image in post-processing (forced night only: < 1)
+    headlights: float = 0.0  # ego headlight intensity in [0, 1] (forced night only)
+    rain: float = 0.0  # precipitation in [0, 1]: rain streaks (forced rain only)
+    wind: float = 0.0  # wind in [0, 1]: slant of the rain streaks
+    frame_seed: int = 0  # seed of the frame's random draws in post-processing (rain streaks)
 
     def to_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
@@ -66,7 +111,7 @@ class Conditions:
 
 def conditions_for(
     seed: int, town: str, route_id: int, frame: int, *, vary: bool = True, route_weather: dict[str, float] | None = None,
-    t_s: float | None = None, drift: bool = True,
+    t_s: float | None = None, drift: bool = True, force: list[str] | tuple[str, ...] | None = None,
 ) -> Conditions:
     """Deterministic :class:`Conditions` for one frame from ``(seed, town, route, frame)`` and its driving time.
 
@@ -76,7 +121,9 @@ def conditions_for(
     are drawn from the seed otherwise; the brightness is drawn per route and the exposure jitters per frame.
     With ``t_s`` (seconds since the route's start) and ``drift`` (``generate.weather_drift``) the sun and the
     weather then drift smoothly along the route (module docstring: :func:`drift_conditions`); ``t_s=None`` or
-    ``drift=False`` gives the route's base conditions for every frame.
+    ``drift=False`` gives the route's base conditions for every frame. ``force`` (``generate.force_weather``,
+    CARLA assignments ``"key=value"``) then overrides the weather it names (module docstring: forced weather);
+    a bad assignment is a :class:`BevbenchError` naming ``generate.force_weather``.
     """
     if not vary:
         return Conditions()
@@ -103,7 +150,88 @@ def conditions_for(
     if drift and t_s is not None:
         cond = drift_conditions(cond, _drift_curves(int(seed), str(town), int(route_id)), float(t_s))
     f = np.random.default_rng([stable_seed("frame-exposure", town), int(seed) & 0xFFFFFFFF, int(route_id), int(frame)])
-    return Conditions(exposure=float(f.uniform(0.94, 1.06)), **cond)
+    exposure = float(f.uniform(0.94, 1.06))
+    if force:
+        cond = forced_conditions(cond, parse_force_weather(force))
+        cond["frame_seed"] = int(np.random.default_rng([stable_seed("frame-post", town), int(seed) & 0xFFFFFFFF, int(route_id),
+                                                        int(frame)]).integers(0, 2**31 - 1))
+    return Conditions(exposure=exposure, **cond)
+
+
+def parse_force_weather(assignments) -> dict[str, float]:
+    """``generate.force_weather`` (a list of strings, or one string) -> ``{CARLA key: value}``. Each item is
+    ``"key=value"`` (an item may hold several, comma-separated); a key outside :data:`FORCE_KEYS`, a repeated
+    key, a value that is not a finite number or lies outside the key's range is a :class:`BevbenchError`
+    naming ``generate.force_weather``."""
+    if isinstance(assignments, str):
+        assignments = [assignments]
+    try:
+        return dict(_parse_force(tuple(assignments)))
+    except TypeError:  # an unhashable item: let the parser name it
+        return dict(_parse_force.__wrapped__(list(assignments)))
+
+
+@functools.lru_cache(maxsize=64)
+def _parse_force(assignments) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in assignments:
+        if not isinstance(item, str):
+            raise BevbenchError(f"expected 'key=value' strings, got {item!r}", field=FORCE_FIELD)
+        for part in (p.strip() for p in item.split(",")):
+            if not part:
+                continue
+            key, eq, text = (x.strip() for x in part.partition("="))
+            if not eq:
+                raise BevbenchError(f"{part!r} is not a 'key=value' assignment (e.g. sun_altitude_angle=-30)", field=FORCE_FIELD)
+            if key not in FORCE_KEYS:
+                raise BevbenchError(f"unknown CARLA weather parameter {key!r}; valid: {', '.join(sorted(FORCE_KEYS))}", field=FORCE_FIELD)
+            if key in out:
+                raise BevbenchError(f"{key} is assigned twice", field=FORCE_FIELD)
+            try:
+                value = float(text)
+            except ValueError:
+                raise BevbenchError(f"{key}={text!r} is not a number", field=FORCE_FIELD) from None
+            lo, hi = FORCE_KEYS[key]
+            if not math.isfinite(value) or not lo <= value <= hi:
+                raise BevbenchError(f"{key}={text} is outside [{lo:g}, {hi:g}]", field=FORCE_FIELD)
+            out[key] = value
+    return out
+
+
+def daylight(sun_altitude: float) -> float:
+    """Image gain under a sun at ``sun_altitude`` degrees: 1 from +8 degrees up, falling linearly to
+    :data:`NIGHT_GAIN` at -12 degrees (the end of nautical twilight) and below."""
+    u = float(np.clip((sun_altitude + 12.0) / 20.0, 0.0, 1.0))
+    return NIGHT_GAIN + (1.0 - NIGHT_GAIN) * u
+
+
+def forced_conditions(cond: dict[str, float], w: dict[str, float]) -> dict[str, float]:
+    """A frame's :class:`Conditions` field dict (without the exposure) with the forced CARLA weather ``w``
+    (:func:`parse_force_weather`) applied (module docstring: forced weather)."""
+    out = dict(cond)
+    if "sun_azimuth_angle" in w:
+        out["sun_azimuth"] = w["sun_azimuth_angle"] % 360.0
+    if "cloudiness" in w:
+        out["cloudiness"] = w["cloudiness"] / 100.0
+    if "fog_density" in w:
+        d = w["fog_density"] / 100.0
+        out["fog"] = 0.0025 * 60.0**d
+        if "cloudiness" not in w:
+            out["cloudiness"] = max(out["cloudiness"], min(1.0, 1.2 * d))
+    if "wetness" in w or "precipitation_deposits" in w:
+        out["wetness"] = max(w.get("wetness", 0.0), w.get("precipitation_deposits", 0.0)) / 100.0
+    if "sun_altitude_angle" in w:
+        alt = w["sun_altitude_angle"]
+        out["sun_elevation"] = alt
+        out["night_gain"] = daylight(alt)
+        out["headlights"] = float(np.clip((8.0 - alt) / 14.0, 0.0, 1.0))  # on from +8, full from -6 degrees
+    rain = w.get("precipitation", 0.0) / 100.0
+    if rain > 0:
+        out["rain"] = rain
+        out["brightness"] = out["brightness"] * (1.0 - 0.35 * rain)
+        out["fog"] = max(out["fog"], 0.004 + 0.01 * rain)
+    out["wind"] = w.get("wind_intensity", 0.0) / 100.0
+    return out
 
 
 @functools.lru_cache(maxsize=512)

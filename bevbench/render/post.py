@@ -1,4 +1,5 @@
-"""The last stage: exposure and a mild lens vignette, one ``cv2.multiply`` per image with a fixed per-pixel gain."""
+"""The last stage: the forced scene effects (night, rain), then exposure and a mild lens vignette, one
+``cv2.multiply`` per image with a fixed per-pixel gain."""
 from __future__ import annotations
 
 import cv2
@@ -21,5 +22,18 @@ def expose(img: np.ndarray, vignette: np.ndarray, exposure: float) -> np.ndarray
 
 def finish(img: np.ndarray, vignette: np.ndarray, cond, lut) -> np.ndarray:
     """The last stage of a camera image: the scene's own effects of ``cond`` for the camera of ``lut``
-    (:class:`~bevbench.render.rig.CameraLUT`), then vignette and exposure (:func:`expose`)."""
+    (:class:`~bevbench.render.rig.CameraLUT`), then vignette and exposure (:func:`expose`).
+
+    Forced night (``cond.night_gain`` < 1) darkens the ambient-lit image and adds the headlight beams
+    (:mod:`bevbench.render.night`); forced rain (``cond.rain`` > 0) adds the streaks (:mod:`bevbench.render.rain`).
+    Without them (every unforced frame) the image goes straight to :func:`expose`, as it always did."""
+    if getattr(cond, "night_gain", 1.0) < 1.0:
+        from bevbench.render.conditions import Light
+        from bevbench.render.night import apply_night
+
+        img = apply_night(img, lut.cam, lut.range_m, cond.night_gain, cond.headlights, Light.of(cond).top)
+    if getattr(cond, "rain", 0.0) > 0.0:
+        from bevbench.render.rain import add_rain
+
+        img = add_rain(img, cond.rain, cond.wind, cond.frame_seed, lut.cam.name)
     return expose(img, vignette, cond.exposure)
