@@ -45,6 +45,11 @@ def register(subparsers) -> None:
     world = p.add_mutually_exclusive_group()
     world.add_argument("--procedural", action="store_true", help="load our embedded procedural town into the server (generate_opendrive_world)")
     world.add_argument("--xodr", type=Path, default=None, help="load this OpenDRIVE file into the server (generate_opendrive_world)")
+    p.add_argument("--vehicles-per-km", type=float, default=None, metavar="N",
+                   help="moving vehicles (Traffic Manager) per km of driving lane (default: generate.vehicles_per_km, 0)")
+    p.add_argument("--pedestrians-per-km", type=float, default=None, metavar="N",
+                   help="walking pedestrians per km of sidewalk (default: generate.pedestrians_per_km, 0)")
+    p.add_argument("--tm-port", type=int, default=None, help="Traffic Manager port (default: 8000)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key, e.g. record.fixed_delta_s=0.1")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -55,17 +60,19 @@ def run(args) -> int:
     from bevbench.config import parse_set_args, resolve
     from bevbench.record.recorder import RecordJob, record
     from bevbench.record.server import CarlaServer
+    from bevbench.record.traffic import TM_PORT
 
     overrides = parse_set_args(args.set)
     for key, value in (("record.host", args.host), ("record.port", args.port), ("record.timeout_s", args.timeout),
-                       ("record.load_timeout_s", args.load_timeout), ("record.mode", args.mode)):
+                       ("record.load_timeout_s", args.load_timeout), ("record.mode", args.mode),
+                       ("generate.vehicles_per_km", args.vehicles_per_km), ("generate.pedestrians_per_km", args.pedestrians_per_km)):
         if value is not None:
             overrides[key] = value
     cfg = resolve(args.preset, overrides)
     ids = sorted({i for group in args.route_ids for i in group}) if args.route_ids else None
     job = RecordJob(
         town=args.town, out=args.out, routes_file=args.routes, route_ids=ids, spacing_m=args.spacing,
-        procedural=args.procedural, xodr_file=args.xodr,
+        procedural=args.procedural, xodr_file=args.xodr, tm_port=TM_PORT if args.tm_port is None else args.tm_port,
     )
     if job.routes_file is not None and not job.routes_file.is_file():
         from bevbench.errors import BevbenchError
@@ -77,4 +84,9 @@ def run(args) -> int:
     total = sum(r.frames for r in results)
     skipped = sum(r.skipped for r in results)
     print(f"recorded {len(results)} routes of {args.town} into {args.out}: {total} frames ({new} new, {skipped} routes already complete)")
+    if new and (cfg.generate.vehicles_per_km or cfg.generate.pedestrians_per_km):
+        from bevbench.data import format as fmt
+
+        t = fmt.read_manifest(args.out).get("traffic", {}).get(args.town, {})
+        print(f"traffic: {t.get('vehicles', 0)} vehicles, {t.get('pedestrians', 0)} pedestrians (spawned with seed {t.get('seed')}, destroyed at the end)")
     return 0

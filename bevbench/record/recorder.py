@@ -44,8 +44,10 @@ from bevbench.data import format as fmt
 from bevbench.data.generate import allocate_frames
 from bevbench.errors import BevbenchError
 from bevbench.geometry import BevGrid, world_to_ego_xy
+from bevbench.record.actors import dynamic_channels, with_actor_channels
 from bevbench.record.noise import DriveNoise, noise_fingerprint
 from bevbench.record.server import POSE_KEYS, CameraSpec, Server, weather_kwargs
+from bevbench.record.traffic import TM_PORT, plan_traffic, traffic_settings
 
 #: Version of the progress files under ``<out>/.record/``.
 PROGRESS_VERSION = 1
@@ -338,8 +340,14 @@ def record_route(
     fingerprint: dict[str, Any],
     calibration: dict[str, dict[str, Any]],
     on_frame: Callable[[int, int], None] | None = None,
+    dynamic: list[str] | None = None,
+    grid: BevGrid | None = None,
 ) -> RouteResult:
-    """Record one route into ``out/<town>/route_<id>`` (resuming a partial one). Returns its :class:`RouteResult`."""
+    """Record one route into ``out/<town>/route_<id>`` (resuming a partial one). Returns its :class:`RouteResult`.
+
+    ``dynamic`` (the ``vehicle`` / ``pedestrian`` channels of ``bev.channels``): each frame's BEV gets the
+    footprints of the server's actors (:meth:`Server.actors`, after the capture tick) in the ``grid``, seen
+    from the frame's written pose."""
     rdir = fmt.route_dir(out, route.town, route.route_id)
     ppath = _progress_path(out, route.town, route.route_id)
     s_frames = frame_positions(route.length_m, spacing_m)
@@ -352,7 +360,7 @@ def record_route(
     if progress is not None:
         if "controller" in progress["fingerprint"]:  # drive mode: progress files from before record.noise were noise-free
             progress["fingerprint"].setdefault("noise", False)
-        _check_fingerprint(ppath, progress["fingerprint"], fingerprint)
+        _check_fingerprint(ppath, progress["fingerprint"], {"traffic": None, **fingerprint})  # started without traffic: None
     else:
         progress = {"version": PROGRESS_VERSION, "fingerprint": fingerprint, "rows": [], "drive": None}
     rows: list[dict[str, Any]] = progress["rows"]
@@ -366,6 +374,8 @@ def record_route(
 
     def commit(frame: int, images, bev, traj, row, drive_state) -> None:
         nonlocal written
+        if dynamic:
+            bev = with_actor_channels(bev, server.actors(), row, grid, dynamic)  # [3+D,h,w] at the written pose
         written += fmt.write_frame(rdir, frame, images, bev, traj, jpeg_quality=quality, checksums=sums)
         rows.append(row)
         progress["drive"] = drive_state
@@ -472,6 +482,7 @@ class RecordJob:
     spacing_m: float | None = None  # None: the generator's spacing for the route's split (route_spacings)
     procedural: bool = False  # build the server's world from our embedded procedural town
     xodr_file: Path | None = None  # build the server's world from this OpenDRIVE file
+    tm_port: int = TM_PORT  # the Traffic Manager's port (moving traffic, generate.vehicles_per_km > 0)
 
 
 def prepare_world(server: Server, job: RecordJob, layer: TownLayer, cfg: Config) -> tuple[Any, Path]:
@@ -480,17 +491,18 @@ def prepare_world(server: Server, job: RecordJob, layer: TownLayer, cfg: Config)
     Returns (Town built from that file through the town layer, path of the file). A folder recorded from a
     different map is an error naming the file.
     """
+    nav = {"pedestrian_navigation": True} if float(cfg.generate.pedestrians_per_km) > 0 else {}  # walkers need a navmesh
     procedural = job.procedural or (job.xodr_file is None and job.town in layer.embedded and job.town not in CARLA_MAPS)
     if job.xodr_file is not None:
         path = Path(job.xodr_file)
         if not path.is_file():
             raise BevbenchError("no such OpenDRIVE file", path=path, field="--xodr")
-        server.load_opendrive(path.read_text())
+        server.load_opendrive(path.read_text(), **nav)
     elif procedural:
         if job.town not in layer.embedded:
             raise BevbenchError(f"no embedded procedural town {job.town!r}; valid: {', '.join(layer.embedded)}", field="--town")
         xodr = layer.embedded_xodr(job.town) if layer.embedded_xodr else layer.load_town(job.town, cfg=cfg.town).xodr
-        server.load_opendrive(xodr)
+        server.load_opendrive(xodr, **nav)
     else:
         server.load_map(job.town)
     text = server.opendrive()
@@ -526,8 +538,11 @@ def _existing_manifest(out: Path, cfg: Config) -> dict[str, Any]:
     return meta
 
 
-def _write_manifest(job: RecordJob, cfg: Config, server_desc: str, results: list[RouteResult], calibration) -> None:
-    """Create or extend ``dataset.json`` (source ``carla``) with the complete routes in ``results``."""
+def _write_manifest(job: RecordJob, cfg: Config, server_desc: str, results: list[RouteResult], calibration,
+                    traffic: dict[str, Any] | None = None) -> None:
+    """Create or extend ``dataset.json`` (source ``carla``) with the complete routes in ``results``; ``traffic``
+    (this run's settings and spawned counts) goes under ``traffic.<town>``, and a BEV with dynamic channels lists
+    its channels (:func:`_channels_meta`)."""
     meta = _existing_manifest(job.out, cfg)
     routes = dict(meta.get("routes", {}))
     for r in results:
@@ -550,7 +565,18 @@ def _write_manifest(job: RecordJob, cfg: Config, server_desc: str, results: list
                 **({"noise": cfg.record.noise} if cfg.record.mode == "drive" else {})},
         config=cfg.to_dict(),
     )
+    if traffic is not None:
+        meta["traffic"] = {**meta.get("traffic", {}), job.town: traffic}
+    if dynamic_channels(cfg.bev.channels):
+        meta.update(_channels_meta(cfg))
     fmt.write_manifest(job.out, meta)
+
+
+def _channels_meta(cfg: Config) -> dict[str, Any]:
+    """The manifest's channel list, as the generator writes it (``format.bev_channels_meta`` where the format
+    module has it, else ``{"bev_channels": [...]}``)."""
+    helper = getattr(fmt, "bev_channels_meta", None)
+    return dict(helper(list(cfg.bev.channels))) if helper else {"bev_channels": list(cfg.bev.channels)}
 
 
 def record(server: Server, job: RecordJob, cfg: Config, *, layer: TownLayer | None = None, show_progress: bool = True) -> list[RouteResult]:
@@ -568,6 +594,7 @@ def record(server: Server, job: RecordJob, cfg: Config, *, layer: TownLayer | No
     specs, calibration = rig_specs(cfg)
     _existing_manifest(job.out, cfg)  # refuse a folder of another source or grid before touching the server
     results: list[RouteResult] = []
+    traffic_meta: dict[str, Any] | None = None
     desc = server.describe()
     try:
         town, map_path = prepare_world(server, job, layer, cfg)
@@ -588,6 +615,10 @@ def record(server: Server, job: RecordJob, cfg: Config, *, layer: TownLayer | No
             "calibration_sha1": hashlib.sha1(json.dumps(calibration, sort_keys=True).encode()).hexdigest(),
             "map_sha1": hashlib.sha1(map_path.read_bytes()).hexdigest(),
         }
+        traffic = traffic_settings(cfg)  # None: no moving traffic
+        if traffic is not None:
+            fingerprint["traffic"] = dict(traffic)
+        dynamic = dynamic_channels(cfg.bev.channels)
         if cfg.record.mode == "drive":
             fingerprint["controller"] = {k: getattr(cfg.record, k) for k in ("target_speed_mps", "turn_speed_mps", "lookahead_m", "wheelbase_m", "max_steer_deg", "kp", "ki", "kd")}
             fingerprint["noise"] = noise_fingerprint(cfg)
@@ -597,6 +628,12 @@ def record(server: Server, job: RecordJob, cfg: Config, *, layer: TownLayer | No
             server.set_synchronous(cfg.record.fixed_delta_s)
             first = server.road_pose(layer.frame_pose(todo[0], 0.0))
             server.spawn_ego(first, blueprint=cfg.record.vehicle, physics=cfg.record.mode == "drive")
+            if traffic is not None:  # before the cameras: no images queue up during the warm-up ticks
+                starts = [(p["x"], p["y"]) for p in (layer.frame_pose(r, 0.0) for r in todo)]
+                plan = plan_traffic(traffic, *server.lane_km(), starts, job.tm_port)
+                spawned = server.spawn_traffic(plan)
+                traffic_meta = {**traffic, "vehicles": spawned.vehicles, "pedestrians": spawned.walkers,
+                                "planned": {"vehicles": plan.vehicles, "pedestrians": plan.walkers}}
             server.attach_cameras(specs)
             with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), disable=not show_progress) as bar:
                 for r in todo:
@@ -606,11 +643,12 @@ def record(server: Server, job: RecordJob, cfg: Config, *, layer: TownLayer | No
                             server, r, out=job.out, gt=gt, layer=layer, cfg=cfg, spacing_m=spacings[r.route_id],
                             fingerprint=fingerprint, calibration=calibration,
                             on_frame=lambda n, total, task=task: bar.update(task, completed=n),
+                            dynamic=dynamic, grid=grid,
                         )
                     )
     finally:
         server.destroy_actors()
         server.restore_asynchronous()
         if results:
-            _write_manifest(job, cfg, desc, results, calibration)
+            _write_manifest(job, cfg, desc, results, calibration, traffic_meta)
     return results

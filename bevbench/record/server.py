@@ -1,7 +1,8 @@
 """Every call to the CARLA server API, behind one narrow interface (:class:`Server`).
 
 The recorder (:mod:`bevbench.record.recorder`) only ever talks to a :class:`Server`; :class:`CarlaServer` is the
-one implementation that touches ``carla.Client``. Tests drive the recorder with a fake that implements the
+one implementation that touches ``carla.Client`` (moving traffic through :class:`bevbench.record.traffic.CarlaTraffic`,
+which it owns). Tests drive the recorder with a fake that implements the
 same methods, so nothing else in bevbench needs a simulator.
 
 Poses are plain dicts ``{"x","y","z","pitch","yaw","roll"}`` in CARLA world coordinates (metres, degrees),
@@ -25,6 +26,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from bevbench.errors import BevbenchError
+from bevbench.record.actors import actor_frame
+from bevbench.record.traffic import CarlaTraffic, TrafficCount, TrafficPlan, lane_km
+from bevbench.towns.actors import ActorFrame
 
 #: Keys of a pose dict (CARLA world: metres, degrees).
 POSE_KEYS = ("x", "y", "z", "pitch", "yaw", "roll")
@@ -102,8 +106,9 @@ class Server(Protocol):
     def load_map(self, town: str) -> None:
         """Load one of the server's own maps (``"Town01"``); a no-op when it is already loaded."""
 
-    def load_opendrive(self, xodr: str) -> None:
-        """Build a world from OpenDRIVE text (``client.generate_opendrive_world``): our procedural towns."""
+    def load_opendrive(self, xodr: str, pedestrian_navigation: bool = False) -> None:
+        """Build a world from OpenDRIVE text (``client.generate_opendrive_world``): our procedural towns.
+        ``pedestrian_navigation``: also build the pedestrians' navigation mesh (needed to spawn pedestrians)."""
 
     def opendrive(self) -> str:
         """OpenDRIVE text of the loaded map (``world.get_map().to_opendrive()``)."""
@@ -145,8 +150,18 @@ class Server(Protocol):
     def read_images(self, frame: int) -> dict[str, np.ndarray]:
         """RGB uint8 [H,W,3] per camera name for server frame ``frame`` (older queued images are dropped)."""
 
+    def lane_km(self) -> tuple[float, float]:
+        """(km of driving lane, km of sidewalk) of the loaded map (:func:`bevbench.record.traffic.lane_km`)."""
+
+    def spawn_traffic(self, plan: TrafficPlan) -> TrafficCount:
+        """Spawn moving vehicles (Traffic Manager) and pedestrians (AI controllers) as ``plan`` says; after
+        :meth:`spawn_ego`, in synchronous mode. Returns what was spawned."""
+
+    def actors(self) -> ActorFrame:
+        """Every vehicle and pedestrian of the world but the ego after the last tick (box centre, yaw, size)."""
+
     def destroy_actors(self) -> None:
-        """Destroy the cameras and the ego this object spawned. Never raises."""
+        """Destroy the traffic, the cameras and the ego this object spawned. Never raises."""
 
 
 def bgra_to_rgb(raw: bytes | np.ndarray, width: int, height: int) -> np.ndarray:
@@ -197,6 +212,7 @@ class CarlaServer:
         self._physics = False
         self._map = None  # carla.Map of the loaded world (road_pose), fetched once
         self._cameras: list[tuple[CameraSpec, Any, queue.Queue]] = []
+        self._traffic: CarlaTraffic | None = None
         self._client = carla.Client(host, self.port)
         self._client.set_timeout(self.timeout_s)
         self._world = self._call("connect", self._client.get_world)
@@ -281,11 +297,11 @@ class CarlaServer:
             return
         self._world = self._load(f"load_world({town!r})", self._client.load_world, town)
 
-    def load_opendrive(self, xodr: str) -> None:
+    def load_opendrive(self, xodr: str, pedestrian_navigation: bool = False) -> None:
         c = self._carla
         params = c.OpendriveGenerationParameters(
             vertex_distance=2.0, max_road_length=50.0, wall_height=0.0, additional_width=0.6,
-            smooth_junctions=True, enable_mesh_visibility=True, enable_pedestrian_navigation=False,
+            smooth_junctions=True, enable_mesh_visibility=True, enable_pedestrian_navigation=bool(pedestrian_navigation),
         )
         self._load("generate_opendrive_world", self._client.generate_opendrive_world, xodr, params)
         self._world = self._call("get_world", self._client.get_world)
@@ -400,7 +416,25 @@ class CarlaServer:
             out[spec.name] = bgra_to_rgb(image.raw_data, image.width, image.height)
         return out
 
+    def lane_km(self) -> tuple[float, float]:
+        if self._map is None:
+            self._map = self._call("get_map", self._world.get_map)
+        return self._call("generate_waypoints", lane_km, self._map, self._carla.LaneType)
+
+    def spawn_traffic(self, plan: TrafficPlan) -> TrafficCount:
+        if self._traffic is None:
+            self._traffic = CarlaTraffic(self._carla, self._client, self._world, self._call, self.tick)
+        return self._traffic.spawn(plan)
+
+    def actors(self) -> ActorFrame:
+        everything = self._call("get_actors", self._world.get_actors)
+        ego = [self._ego.id] if self._ego is not None else []
+        return actor_frame(everything.filter("vehicle.*"), everything.filter("walker.pedestrian.*"), exclude_ids=ego)
+
     def destroy_actors(self) -> None:
+        if self._traffic is not None:  # first: the Traffic Manager leaves synchronous mode before the world does
+            self._traffic.destroy()
+            self._traffic = None
         for _spec, actor, _q in self._cameras:
             for step in (actor.stop, actor.destroy):  # apart: a sensor that fails to stop is still destroyed
                 try:
