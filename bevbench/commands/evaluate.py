@@ -41,7 +41,7 @@ def run(args) -> int:
     table.add_column("IoU (mean of frames)", justify="right")
     table.add_column("val threshold", justify="right")
     table.add_column("IoU at it (dataset)", justify="right")
-    for name in ("road", "lane", "route"):
+    for name in res["thresholds"]:  # every channel of the run's bev.channels, in order
         table.add_row(name, f"{res['metrics'][f'{split}/iou_{name}']:.4f}", f"{res['summary'][f'frame_mean_iou_{name}']:.4f}",
                       f"{res['thresholds'][name]:.2f}", f"{res['metrics'][f'{split}/iou_{name}_valthr']:.4f}")
     console = Console()

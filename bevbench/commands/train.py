@@ -63,7 +63,7 @@ def run(args) -> int:
     res = train(cfg, args.data, run_name=args.run_name, resume=args.resume)
     console = Console()
     console.print(f"[bold]{res['run_name']}[/bold]  run {res['run_id']}  ({res['steps']} steps, {res['train_seconds']:.0f} s)")
-    for key in ("val/loss", "val/iou_road", "val/iou_lane", "val/iou_route"):
+    for key in ("val/loss", *[f"val/iou_{c}" for c in cfg.bev.channels]):
         if key in res["metrics"]:
             console.print(f"  {key:14s} {res['metrics'][key]:.4f}")
     console.print(f"  best: {res['best_checkpoint']}\n  last: {res['last_checkpoint']}\n  tracking: {res['tracking_uri']}")

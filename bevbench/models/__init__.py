@@ -2,7 +2,8 @@
 
 ``build_model(cfg.model, cfg.bev, n_cameras, (H, W))`` returns an ``nn.Module`` whose ``forward(batch)`` maps the
 batch dict (``images [B,N,3,H,W]``, ``intrinsics [B,N,3,3]``, ``extrinsics [B,N,4,4]``, ``trajectory [B,1,h,w]``)
-to logits ``[B,3,h,w]`` (road, lane, route) on the BEV grid of ``cfg.bev``. torch/timm are imported lazily.
+to logits ``[B,C,h,w]`` (one per ``cfg.bev.channels``: road, lane, route, optionally vehicle, pedestrian) on the BEV
+grid of ``cfg.bev``. torch/timm are imported lazily.
 """
 from __future__ import annotations
 
@@ -76,7 +77,7 @@ def _check(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int, image
 def build_model(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int,
                 image_size: tuple[int, int]) -> "nn.Module":
     """The network named by ``model_cfg.name`` ("cvt" | "unet") for ``n_cameras`` images of ``image_size``
-    = (H, W) pixels and the BEV grid of ``bev_cfg``. ``forward(batch) -> logits [B,3,h,w]``.
+    = (H, W) pixels and the BEV grid of ``bev_cfg``. ``forward(batch) -> logits [B,C,h,w]``, C = ``len(bev_cfg.channels)``.
 
     The CVT works for any number of cameras at run time (``n_cameras`` is only checked); the UNet stacks exactly
     ``n_cameras`` images. Unknown names or inconsistent fields raise :class:`BevbenchError` naming the field.
@@ -103,6 +104,7 @@ def build_model(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int,
             refine_blocks=model_cfg.cvt_refine_blocks,
             decoder_channels=tuple(int(c) for c in model_cfg.decoder_channels),
             trajectory=model_cfg.trajectory,
+            out_channels=len(bev_cfg.channels),
         )
     from bevbench.models.unet import UNet
 
@@ -114,6 +116,7 @@ def build_model(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int,
         pretrained_file=model_cfg.pretrained_file,
         taps=tuple(int(t) for t in model_cfg.unet_taps),
         decoder_channels=tuple(int(c) for c in model_cfg.unet_decoder_channels),
+        out_channels=len(bev_cfg.channels),
     )
 
 

@@ -15,8 +15,10 @@ import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
 
-#: Display colours (RGB in [0,1]) of the BEV channels, drawn in this order over a dark background.
-CHANNEL_COLOURS = {"road": (0.55, 0.55, 0.58), "route": (0.90, 0.15, 0.15), "lane": (1.0, 0.85, 0.10)}
+#: Display colours (RGB in [0,1]) of the BEV channels, drawn in this order over a dark background (the dynamic
+#: vehicle and pedestrian channels last, on top).
+CHANNEL_COLOURS = {"road": (0.55, 0.55, 0.58), "route": (0.90, 0.15, 0.15), "lane": (1.0, 0.85, 0.10),
+                   "vehicle": (0.20, 0.55, 1.0), "pedestrian": (0.95, 0.30, 0.95)}
 BACKGROUND = (0.08, 0.08, 0.10)
 
 
@@ -27,23 +29,35 @@ def _mlflow(trainer: "L.Trainer") -> MLFlowLogger | None:
     return None
 
 
-def bev_to_rgb(bev: np.ndarray | torch.Tensor) -> np.ndarray:
-    """BEV channels ``[3,h,w]`` (road, lane, route; {0,1} or probabilities, > 0.5 drawn) -> RGB float ``[h,w,3]``."""
+def _channels(n: int, channels=None) -> list[str]:
+    """The channel names of a [C,...] BEV tensor: ``channels``, else the study's three."""
     from bevbench.data.format import CHANNELS  # lazily: StepTimer & co. import without the data stack (cv2, pandas)
 
+    names = list(channels) if channels is not None else list(CHANNELS)
+    if len(names) != n:
+        raise ValueError(f"{n} BEV channels but names {names}")
+    return names
+
+
+def bev_to_rgb(bev: np.ndarray | torch.Tensor, channels=None) -> np.ndarray:
+    """BEV channels ``[C,h,w]`` ({0,1} or probabilities, > 0.5 drawn; ``channels`` names them, default road, lane,
+    route) -> RGB float ``[h,w,3]``, in the order of :data:`CHANNEL_COLOURS`."""
     bev = bev.detach().float().cpu().numpy() if isinstance(bev, torch.Tensor) else np.asarray(bev, dtype=np.float32)
+    names = _channels(bev.shape[0], channels)
     rgb = np.empty(bev.shape[1:] + (3,), np.float32)  # [h,w,3]
     rgb[:] = BACKGROUND
-    for name in ("road", "route", "lane"):
-        rgb[bev[CHANNELS.index(name)] > 0.5] = CHANNEL_COLOURS[name]
+    for name in CHANNEL_COLOURS:
+        if name in names:
+            rgb[bev[names.index(name)] > 0.5] = CHANNEL_COLOURS[name]
     return rgb
 
 
-def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: int, title: str = ""):
+def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: int, title: str = "", channels=None):
     """Matplotlib figure, one row per frame: camera image, input trajectory, ground truth, prediction.
 
-    ``batch`` holds ImageNet-normalised ``images [B,N,3,H,W]``, ``trajectory [B,1,h,w]``, ``bev [B,3,h,w]``;
-    ``probs [B,3,h,w]`` are the predicted probabilities. Each prediction panel's title gives its per-frame IoU.
+    ``batch`` holds ImageNet-normalised ``images [B,N,3,H,W]``, ``trajectory [B,1,h,w]``, ``bev [B,C,h,w]``;
+    ``probs [B,C,h,w]`` are the predicted probabilities of ``channels`` (default road, lane, route). Each
+    prediction panel's title gives its per-frame IoU.
     """
     import matplotlib
 
@@ -52,11 +66,11 @@ def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: 
     from matplotlib.patches import Patch
 
     from bevbench.data.dataset import denormalize_images
-    from bevbench.data.format import CHANNELS
     from bevbench.training.metrics import per_frame_iou
 
     n = probs.shape[0]
-    ious = per_frame_iou(probs, batch["bev"]).numpy()  # [B,3]
+    names = _channels(probs.shape[1], channels)
+    ious = per_frame_iou(probs, batch["bev"]).numpy()  # [B,C]
     cams = denormalize_images(batch["images"][:, camera_index].float().cpu()).clamp(0, 255) / 255.0  # [B,3,H,W]
     fig, axes = plt.subplots(n, 4, figsize=(13, 3.2 * n), squeeze=False, gridspec_kw={"width_ratios": [1.8, 1, 1, 1]})
     for i in range(n):
@@ -64,16 +78,16 @@ def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: 
         panels = [
             (cams[i].permute(1, 2, 0).numpy(), f"camera {camera_index}: {meta}"),
             (batch["trajectory"][i, 0].float().cpu().numpy(), "input trajectory"),
-            (bev_to_rgb(batch["bev"][i]), "ground truth"),
-            (bev_to_rgb(probs[i]), "prediction  IoU " + " ".join(f"{c[0]}={v:.2f}" for c, v in zip(CHANNELS, ious[i]))),
+            (bev_to_rgb(batch["bev"][i], names), "ground truth"),
+            (bev_to_rgb(probs[i], names), "prediction  IoU " + " ".join(f"{c[0]}={v:.2f}" for c, v in zip(names, ious[i]))),
         ]
         for ax, (img, label) in zip(axes[i], panels):
             ax.imshow(img, cmap="gray" if img.ndim == 2 else None, interpolation="nearest")
             ax.set_title(label, fontsize=9)
             ax.set_xticks([])
             ax.set_yticks([])
-    handles = [Patch(color=CHANNEL_COLOURS[c], label=c) for c in CHANNELS]
-    fig.legend(handles=handles, loc="lower center", ncol=3, frameon=False)
+    handles = [Patch(color=CHANNEL_COLOURS[c], label=c) for c in names]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False)
     if title:
         fig.suptitle(title)
     fig.tight_layout(rect=(0, 0.03, 1, 0.97 if title else 1))
@@ -118,9 +132,10 @@ class PredictionFigures(L.Callback):
 
         dev = {k: v.to(pl_module.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         with torch.no_grad():
-            probs = torch.sigmoid(pl_module(dev).float()).cpu()  # [B,3,h,w]
+            probs = torch.sigmoid(pl_module(dev).float()).cpu()  # [B,C,h,w]
         epoch = trainer.current_epoch
-        fig = prediction_figure(batch, probs, self.camera_index, title=f"epoch {epoch}  step {trainer.global_step}")
+        fig = prediction_figure(batch, probs, self.camera_index, title=f"epoch {epoch}  step {trainer.global_step}",
+                                channels=getattr(pl_module, "channels", None))
         try:
             logger.experiment.log_figure(logger.run_id, fig, f"predictions/epoch_{epoch:03d}.png")
         finally:

@@ -1,7 +1,8 @@
-"""BEV losses: sigmoid focal and L1-on-probabilities, per channel (road, lane, route), with channel weights.
+"""BEV losses: sigmoid focal and L1-on-probabilities, per channel (``bev.channels``: road, lane, route, optionally
+vehicle, pedestrian), with channel weights.
 
-Both losses take logits ``[B,3,h,w]`` and binary targets ``[B,3,h,w]`` (float {0,1}) and return
-``(total, per_channel)`` where ``per_channel`` is ``[3]`` (one scalar per channel, logged as
+Both losses take logits ``[B,C,h,w]`` and binary targets ``[B,C,h,w]`` (float {0,1}) and return
+``(total, per_channel)`` where ``per_channel`` is ``[C]`` (one scalar per channel, logged as
 ``{split}/loss_road`` ...) and ``total = sum_c w_c * per_channel_c / sum_c w_c`` (weights from
 ``train.channel_weights``; only their ratios matter).
 
@@ -21,6 +22,9 @@ the loss of a channel's *positive* pixels, like ``BCEWithLogitsLoss(pos_weight=.
 loss's optimum from predicting a pixel positive at a 50 % posterior to ``1 / (1 + w)`` (for L1 on
 probabilities exactly; for the focal loss approximately), i.e. it trades lane precision for recall at the fixed
 0.5 threshold. The ``quick`` CPU preset uses it for lanes (docs/training.md says why and what it costs).
+
+With more than three channels, ``train.channel_weights`` / ``train.pos_weights`` give one value per channel, or
+one for all, or the study's three (the extra channels then get 1; :func:`bevbench.config.per_channel`).
 """
 from __future__ import annotations
 
@@ -45,21 +49,22 @@ def _check_weights(weights, n: int = NUM_CHANNELS, field: str = "train.channel_w
     except (TypeError, ValueError) as exc:
         raise BevbenchError(f"expected {n} numbers, got {weights!r}", field=field) from exc
     if len(w) != n:
-        raise BevbenchError(f"expected {n} weights (road, lane, route), got {len(w)}", field=field)
+        raise BevbenchError(f"expected {n} weights (one per channel), got {len(w)}", field=field)
     if any(not math.isfinite(v) or v < 0 for v in w) or sum(w) <= 0:
         raise BevbenchError(f"weights must be finite, >= 0 and not all 0, got {w}", field=field)
     return w
 
 
 class BevLoss(nn.Module):
-    """Base class: per-channel loss ``[3]`` combined with channel weights into one scalar; ``pos_weights`` [3]
-    scale each channel's positive pixels (module docstring)."""
+    """Base class: per-channel loss ``[C]`` combined with channel weights into one scalar; ``pos_weights`` [C]
+    scale each channel's positive pixels (module docstring). C = ``len(channel_weights)``."""
 
     def __init__(self, channel_weights=(1.0, 1.0, 1.0), pos_weights=(1.0, 1.0, 1.0)):
         super().__init__()
-        w = torch.tensor(_check_weights(channel_weights), dtype=torch.float32)
+        n = len(list(channel_weights)) if not isinstance(channel_weights, (str, bytes)) else NUM_CHANNELS
+        w = torch.tensor(_check_weights(channel_weights, n), dtype=torch.float32)
         self.register_buffer("weights", w / w.sum(), persistent=False)
-        pw = _check_weights(pos_weights, field="train.pos_weights")
+        pw = _check_weights(pos_weights, n, field="train.pos_weights")
         if any(v <= 0 for v in pw):
             raise BevbenchError(f"positive weights must be > 0, got {pw}", field="train.pos_weights")
         self.register_buffer("pos_weights", torch.tensor(pw, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)  # [1,C,1,1]
@@ -76,9 +81,11 @@ class BevLoss(nn.Module):
         raise NotImplementedError
 
     def forward(self, logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """logits, target ``[B,3,h,w]`` -> (total scalar, per-channel ``[3]``)."""
+        """logits, target ``[B,C,h,w]`` -> (total scalar, per-channel ``[C]``)."""
         if logits.shape != target.shape:
             raise ValueError(f"logits {tuple(logits.shape)} and target {tuple(target.shape)} differ")
+        if logits.shape[1] != self.weights.numel():
+            raise ValueError(f"the loss has {self.weights.numel()} channel weights, logits have {logits.shape[1]} channels")
         per = self.per_channel(logits.float(), target.float())  # [C]
         return (per * self.weights).sum(), per
 
@@ -119,10 +126,16 @@ class L1Loss(BevLoss):
         return err.mean(dim=(0, 2, 3))  # [C]
 
 
-def build_loss(train_cfg) -> BevLoss:
-    """The loss named by ``train_cfg.loss`` ("focal" | "l1"), configured from the TrainConfig section."""
+def build_loss(train_cfg, channels=("road", "lane", "route")) -> BevLoss:
+    """The loss named by ``train_cfg.loss`` ("focal" | "l1"), configured from the TrainConfig section, for the BEV
+    ``channels`` (``bev.channels``; weights broadcast by :func:`bevbench.config.per_channel`)."""
+    from bevbench.config import per_channel
+
+    channels = list(channels)
+    cw = per_channel(train_cfg.channel_weights, channels, "train.channel_weights")
+    pw = per_channel(train_cfg.pos_weights, channels, "train.pos_weights")
     if train_cfg.loss == "focal":
-        return FocalLoss(train_cfg.focal_alpha, train_cfg.focal_gamma, train_cfg.focal_norm, train_cfg.channel_weights, train_cfg.pos_weights)
+        return FocalLoss(train_cfg.focal_alpha, train_cfg.focal_gamma, train_cfg.focal_norm, cw, pw)
     if train_cfg.loss == "l1":
-        return L1Loss(train_cfg.channel_weights, train_cfg.pos_weights)
+        return L1Loss(cw, pw)
     raise unknown_name("loss", train_cfg.loss, LOSSES)

@@ -1,13 +1,14 @@
 """IoU metrics: dataset-level per channel (torchmetrics) and per-frame per channel (for Table 1 / Figure 7).
 
-* Dataset level: :class:`BevIoU` wraps ``torchmetrics.classification.MultilabelJaccardIndex(num_labels=3,
+* Dataset level: :class:`BevIoU` wraps ``torchmetrics.classification.MultilabelJaccardIndex(num_labels=C,
   average=None, threshold)``: intersections and unions are summed over every pixel of every frame of the split,
-  then divided once per channel. Logged as ``{split}/iou_road``, ``{split}/iou_lane``, ``{split}/iou_route``.
+  then divided once per channel. Logged as ``{split}/iou_<channel>`` for every channel of ``bev.channels``
+  (``{split}/iou_road``, ``{split}/iou_lane``, ``{split}/iou_route``, and ``iou_vehicle`` / ``iou_pedestrian``).
 * Per frame: :func:`per_frame_iou` divides each frame's own intersection by its own union. A frame whose
   channel is empty in both target and prediction (union 0) has an **undefined IoU: NaN**, so that averages over
   frames (``nanmean``) and the per-frame distributions skip it instead of counting a trivial 1 (or 0).
 * Threshold grid: :class:`ThresholdGridIoU` (a torchmetrics ``Metric`` with explicit sum-reduced state:
-  intersections and unions ``[T, 3]`` at each of T thresholds) gives the dataset-level IoU curve per channel;
+  intersections and unions ``[T, C]`` at each of T thresholds) gives the dataset-level IoU curve per channel;
   :func:`select_thresholds` picks each channel's IoU-maximising grid threshold (on the validation split only).
 """
 from __future__ import annotations
@@ -23,25 +24,31 @@ from torchmetrics.classification import MultilabelJaccardIndex
 
 from bevbench.data.format import CHANNELS
 
-#: Columns of the per-frame IoU table (parquet), in order.
+#: Columns of the per-frame IoU table (parquet) of the study's three channels, in order (:func:`frame_columns`).
 FRAME_COLUMNS = ("town", "route", "frame", "segment") + tuple(f"iou_{c}" for c in CHANNELS)
 
 
-class BevIoU(nn.Module):
-    """Dataset-level IoU per channel over BEV predictions ``[B,3,h,w]`` (probabilities) and targets {0,1}."""
+def frame_columns(channels=CHANNELS) -> tuple[str, ...]:
+    """Columns of the per-frame IoU table for ``channels``: town, route, frame, segment, ``iou_<channel>`` ..."""
+    return ("town", "route", "frame", "segment") + tuple(f"iou_{c}" for c in channels)
 
-    def __init__(self, threshold: float = 0.5):
+
+class BevIoU(nn.Module):
+    """Dataset-level IoU per channel over BEV predictions ``[B,C,h,w]`` (probabilities) and targets {0,1}."""
+
+    def __init__(self, threshold: float = 0.5, channels=CHANNELS):
         super().__init__()
-        self.jaccard = MultilabelJaccardIndex(num_labels=len(CHANNELS), average=None, threshold=threshold)
+        self.channels = tuple(channels)
+        self.jaccard = MultilabelJaccardIndex(num_labels=len(self.channels), average=None, threshold=threshold)
 
     def update(self, probs: torch.Tensor, target: torch.Tensor) -> None:
-        """Accumulate one batch: probs ``[B,3,h,w]`` in [0,1], target ``[B,3,h,w]`` {0,1}."""
+        """Accumulate one batch: probs ``[B,C,h,w]`` in [0,1], target ``[B,C,h,w]`` {0,1}."""
         self.jaccard.update(probs.detach().float(), target.detach().to(torch.int64))
 
     def compute(self) -> dict[str, torch.Tensor]:
-        """``{"iou_road": t, "iou_lane": t, "iou_route": t}`` (0-d tensors) over everything since ``reset``."""
-        values = self.jaccard.compute()  # [3]
-        return {f"iou_{c}": values[i] for i, c in enumerate(CHANNELS)}
+        """``{"iou_road": t, "iou_lane": t, "iou_route": t, ...}`` (0-d tensors, one per channel) since ``reset``."""
+        values = self.jaccard.compute()  # [C]
+        return {f"iou_{c}": values[i] for i, c in enumerate(self.channels)}
 
     def reset(self) -> None:
         self.jaccard.reset()
@@ -94,25 +101,26 @@ def select_thresholds(curve: torch.Tensor | np.ndarray, grid: Iterable[float], f
     return out
 
 
-def curve_frame(curve: torch.Tensor | np.ndarray, grid: Iterable[float]) -> pd.DataFrame:
-    """The IoU-vs-threshold table: columns ``threshold`` then one per channel (road, lane, route), one row per
-    grid threshold."""
+def curve_frame(curve: torch.Tensor | np.ndarray, grid: Iterable[float], channels=None) -> pd.DataFrame:
+    """The IoU-vs-threshold table: columns ``threshold`` then one per channel (``channels``, default road, lane,
+    route), one row per grid threshold."""
     values = np.asarray(curve, dtype=np.float64)  # [T,C]
-    df = pd.DataFrame(values, columns=list(CHANNELS[: values.shape[1]]))
+    names = list(channels) if channels is not None else list(CHANNELS[: values.shape[1]])
+    df = pd.DataFrame(values, columns=names)
     df.insert(0, "threshold", [float(t) for t in grid])
     return df
 
 
 def per_frame_iou(probs: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
-    """IoU of each frame and channel: probs ``[B,3,h,w]``, target ``[B,3,h,w]`` -> ``[B,3]`` float, NaN where union 0.
+    """IoU of each frame and channel: probs ``[B,C,h,w]``, target ``[B,C,h,w]`` -> ``[B,C]`` float, NaN where union 0.
 
     A pixel is predicted positive when ``prob > threshold`` (as torchmetrics' multilabel threshold).
     """
-    pred = probs.detach() > threshold  # [B,3,h,w] bool
-    tgt = target.detach() > 0.5  # [B,3,h,w] bool
-    inter = (pred & tgt).sum(dim=(2, 3)).double()  # [B,3]
-    union = (pred | tgt).sum(dim=(2, 3)).double()  # [B,3]
-    iou = inter / union  # [B,3]; 0/0 -> NaN
+    pred = probs.detach() > threshold  # [B,C,h,w] bool
+    tgt = target.detach() > 0.5  # [B,C,h,w] bool
+    inter = (pred & tgt).sum(dim=(2, 3)).double()  # [B,C]
+    union = (pred | tgt).sum(dim=(2, 3)).double()  # [B,C]
+    iou = inter / union  # [B,C]; 0/0 -> NaN
     return iou.float()
 
 
@@ -125,28 +133,29 @@ def _as_list(value: Any, n: int) -> list:
 
 
 class FrameIoUTable:
-    """Collects one row per evaluated frame (FRAME_COLUMNS) and turns them into a DataFrame."""
+    """Collects one row per evaluated frame (:func:`frame_columns` of ``channels``) and turns them into a DataFrame."""
 
-    def __init__(self) -> None:
+    def __init__(self, channels=CHANNELS) -> None:
+        self.channels = tuple(channels)
         self.rows: list[dict[str, Any]] = []
 
     def add(self, batch: dict[str, Any], ious: torch.Tensor) -> None:
-        """Add a batch's frames: ``ious [B,3]`` from :func:`per_frame_iou`; ids from batch town/route/frame/segment."""
+        """Add a batch's frames: ``ious [B,C]`` from :func:`per_frame_iou`; ids from batch town/route/frame/segment."""
         n = ious.shape[0]
         town, route = _as_list(batch["town"], n), _as_list(batch["route"], n)
         frame, segment = _as_list(batch["frame"], n), _as_list(batch["segment"], n)
         values = ious.cpu().numpy()
         for i in range(n):
             row = {"town": str(town[i]), "route": int(route[i]), "frame": int(frame[i]), "segment": str(segment[i])}
-            row.update({f"iou_{c}": float(values[i, j]) for j, c in enumerate(CHANNELS)})
+            row.update({f"iou_{c}": float(values[i, j]) for j, c in enumerate(self.channels)})
             self.rows.append(row)
 
     def extend(self, rows: Iterable[dict[str, Any]]) -> None:
         self.rows.extend(rows)
 
     def frame(self) -> pd.DataFrame:
-        """All rows as a DataFrame (columns FRAME_COLUMNS), sorted by town, route, frame."""
-        df = pd.DataFrame(self.rows, columns=list(FRAME_COLUMNS))
+        """All rows as a DataFrame (columns :func:`frame_columns`), sorted by town, route, frame."""
+        df = pd.DataFrame(self.rows, columns=list(frame_columns(self.channels)))
         df = df.astype({"town": str, "route": "int64", "frame": "int64", "segment": str})
         return df.sort_values(["town", "route", "frame"], kind="stable").reset_index(drop=True)
 
@@ -155,8 +164,9 @@ class FrameIoUTable:
 
 
 def summarise_frames(df: pd.DataFrame) -> dict[str, Any]:
-    """Per-frame IoU summary: NaN-skipping mean per channel overall and per segment, and frame counts."""
-    cols = [f"iou_{c}" for c in CHANNELS]
+    """Per-frame IoU summary: NaN-skipping mean per channel (every ``iou_*`` column) overall and per segment, and
+    frame counts."""
+    cols = [c for c in df.columns if str(c).startswith("iou_")]
     out: dict[str, Any] = {"frames": int(len(df))}
     for col in cols:
         out[f"frame_mean_{col}"] = float(np.nanmean(df[col])) if df[col].notna().any() else float("nan")

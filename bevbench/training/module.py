@@ -1,8 +1,8 @@
 """The one ``LightningModule`` of bevbench: wraps any BEV network (CVT, UNet, or a test's tiny module).
 
-The network maps the batch dict (DESIGN.md) to logits ``[B,3,h,w]`` (road, lane, route). The module adds the
-loss (``train.loss``: focal | l1, per-channel weights), dataset-level IoU per channel and split
-(``{split}/iou_road`` ...), per-frame IoU and the IoU-vs-threshold curve (``train.threshold_grid``) on
+The network maps the batch dict (DESIGN.md) to logits ``[B,C,h,w]`` (``bev.channels``: road, lane, route,
+optionally vehicle, pedestrian). The module adds the loss (``train.loss``: focal | l1, per-channel weights),
+dataset-level IoU per channel and split (``{split}/iou_road`` ... ``{split}/iou_vehicle``), per-frame IoU and the IoU-vs-threshold curve (``train.threshold_grid``) on
 test/evaluation, and the official CVT optimisation: AdamW with a
 OneCycle schedule stepped every iteration (gradient clipping is the Trainer's ``gradient_clip_val``).
 
@@ -19,7 +19,6 @@ import torch
 from torch import nn
 
 from bevbench.config import CAMERA_LAYOUTS, Config
-from bevbench.data.format import CHANNELS
 from bevbench.errors import BevbenchError
 from bevbench.training.losses import build_loss
 from bevbench.training.metrics import BevIoU, FrameIoUTable, ThresholdGridIoU, per_frame_iou
@@ -58,34 +57,39 @@ class BevModule(L.LightningModule):
         self.net = net if net is not None else build_network(self.cfg)
         if self.cfg.train.channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
-        self.loss_fn = build_loss(self.cfg.train)
+        #: the BEV channels predicted, in order (``bev.channels``)
+        self.channels = tuple(self.cfg.bev.channels)
+        self.loss_fn = build_loss(self.cfg.train, self.channels)
         self.threshold = float(self.cfg.train.threshold)
-        self.iou = nn.ModuleDict({f"{s}_iou": BevIoU(self.threshold) for s in SPLITS})  # "train" is a Module attribute
+        self.iou = nn.ModuleDict({f"{s}_iou": BevIoU(self.threshold, self.channels) for s in SPLITS})  # "train" is a Module attribute
         #: Metric prefix of test-stage logs (``evaluate(split_name=...)`` sets it; default "test").
         self.eval_split = "test"
         #: Per-frame IoU rows of the last test run (FRAME_COLUMNS).
-        self.frame_table = FrameIoUTable()
+        self.frame_table = FrameIoUTable(self.channels)
         try:
-            self.grid_iou = ThresholdGridIoU(self.cfg.train.threshold_grid)
+            self.grid_iou = ThresholdGridIoU(self.cfg.train.threshold_grid, len(self.channels))
         except ValueError as exc:
             raise BevbenchError(str(exc), field="train.threshold_grid") from exc
-        #: Dataset-level IoU ``[T, 3]`` at each ``train.threshold_grid`` value of the last test run (CPU float64).
+        #: Dataset-level IoU ``[T, C]`` at each ``train.threshold_grid`` value of the last test run (CPU float64).
         self.threshold_curve = None
 
     # ------------------------------------------------------------------------------------------- forward
     def forward(self, batch: dict[str, Any]) -> torch.Tensor:
-        """Batch dict -> logits ``[B,3,h,w]``."""
+        """Batch dict -> logits ``[B,C,h,w]``."""
         return self.net(batch)
 
     def _step(self, batch: dict[str, Any], split: str, prefix: str) -> tuple[torch.Tensor, torch.Tensor]:
-        target = batch["bev"]  # [B,3,h,w] float {0,1}
-        logits = self(batch)  # [B,3,h,w]
-        loss, per_channel = self.loss_fn(logits, target)  # [], [3]
-        probs = torch.sigmoid(logits.detach().float())  # [B,3,h,w]
+        target = batch["bev"]  # [B,C,h,w] float {0,1}
+        logits = self(batch)  # [B,C,h,w]
+        if logits.shape[1] != target.shape[1]:
+            raise BevbenchError(f"the network predicts {logits.shape[1]} channels, the batch has {target.shape[1]} targets "
+                                f"({', '.join(self.channels)})", field="bev.channels")
+        loss, per_channel = self.loss_fn(logits, target)  # [], [C]
+        probs = torch.sigmoid(logits.detach().float())  # [B,C,h,w]
         self.iou[f"{split}_iou"].update(probs, target)
         bs = target.shape[0]
         self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, prog_bar=split != "train")
-        for i, name in enumerate(CHANNELS):
+        for i, name in enumerate(self.channels):
             self.log(f"{prefix}/loss_{name}", per_channel[i], on_step=False, on_epoch=True, batch_size=bs)
         return loss, probs
 
@@ -103,7 +107,7 @@ class BevModule(L.LightningModule):
         self.grid_iou.update(probs, batch["bev"])
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        """Probabilities ``[B,3,h,w]``."""
+        """Probabilities ``[B,C,h,w]``."""
         return torch.sigmoid(self(batch))
 
     # ------------------------------------------------------------------------------------------- epoch ends
@@ -122,14 +126,14 @@ class BevModule(L.LightningModule):
             self.iou["val_iou"].reset()
 
     def on_test_epoch_start(self) -> None:
-        self.frame_table = FrameIoUTable()
+        self.frame_table = FrameIoUTable(self.channels)
         self.iou["test_iou"].reset()
         self.grid_iou.reset()
         self.threshold_curve = None
 
     def on_test_epoch_end(self) -> None:
         self._log_iou("test", self.eval_split)
-        self.threshold_curve = self.grid_iou.compute().cpu()  # [T,3]
+        self.threshold_curve = self.grid_iou.compute().cpu()  # [T,C]
         self.grid_iou.reset()
 
     # ------------------------------------------------------------------------------------------- optimisation

@@ -37,8 +37,13 @@ PER_FRAME_FILE, SUMMARY_FILE = "per_frame.parquet", "summary.json"
 CURVE_FILE = "iou_vs_threshold.csv"
 #: Once per run, ``eval/threshold_selection.json``: the thresholds selected on the validation routes, and why.
 SELECTION_FILE = "threshold_selection.json"
-#: Params of the validation-selected thresholds, in channel order.
+#: Params of the validation-selected thresholds of the study's channels, in order (:func:`threshold_params`).
 THRESHOLD_PARAMS = tuple(f"eval.threshold_{c}" for c in fmt.CHANNELS)
+
+
+def threshold_params(channels) -> tuple[str, ...]:
+    """Params of the validation-selected thresholds of ``channels`` (``eval.threshold_<channel>``), in order."""
+    return tuple(f"eval.threshold_{c}" for c in channels)
 BEST, LAST = "best.ckpt", "last.ckpt"
 #: Config keys that may differ between a run and its resume (hardware and tracking only).
 RESUME_FREE_KEYS = ("train.accelerator", "train.devices", "train.num_nodes", "train.strategy", "train.tracking_uri", "loader.workers")
@@ -73,10 +78,11 @@ def validate_names(cfg: Config) -> None:
 
 
 def run_tags(cfg: Config, extra: dict[str, Any] | None = None) -> dict[str, str]:
-    """MLflow tags of a training run: model, loss, cameras, seed (+ ``extra``)."""
+    """MLflow tags of a training run: model, loss, cameras, seed, preset, bev_channels (+ ``extra``)."""
     from bevbench.training.module import n_cameras
 
     tags = {"model": cfg.model.name, "loss": cfg.train.loss, "cameras": str(n_cameras(cfg)), "seed": str(cfg.train.seed), "preset": cfg.preset}
+    tags["bev_channels"] = ",".join(cfg.bev.channels)
     tags.update({str(k): str(v) for k, v in (extra or {}).items()})
     return tags
 
@@ -333,11 +339,13 @@ def evaluate(
 
     Loads the run's logged ``config.json`` and ``best.ckpt`` (from the run folder when present, else the
     ``checkpoints/`` artifact; ``torch.load(weights_only=True)``), runs the test loop, and writes to the run:
-    metrics ``{split}/iou_road|iou_lane|iou_route|loss`` (dataset level at ``train.threshold``), the per-frame IoU
+    metrics ``{split}/iou_road|iou_lane|iou_route|loss`` (and ``iou_vehicle`` / ``iou_pedestrian`` when the run's
+    ``bev.channels`` has them; dataset level at ``train.threshold``), the per-frame IoU
     table ``eval/<split>/per_frame.parquet`` (FRAME_COLUMNS; NaN = empty-vs-empty) and ``eval/<split>/summary.json``.
 
     Validation-selected thresholds: the dataset-level IoU at every ``train.threshold_grid`` value is written as
-    ``eval/<split>/iou_vs_threshold.csv`` (``threshold,road,lane,route``) and the metrics
+    ``eval/<split>/iou_vs_threshold.csv`` (``threshold,road,lane,route`` and one column per further channel of
+    the run's ``bev.channels``) and the metrics
     ``{split}/iou_<channel>_valthr`` are the IoU at each channel's threshold selected on the run's validation
     routes (``loader.val``) only. The selection is made once per run, the first time the run is evaluated on any
     split (with an extra pass over the validation routes unless the split is them), logged as params
@@ -374,7 +382,8 @@ def evaluate(
             best = tracking.download_artifact(mlflow_client, run_id, f"checkpoints/{BEST}", tmp)
         module = load_checkpoint(best)
     grid = [float(v) for v in cfg.train.threshold_grid]
-    thresholds = _logged_thresholds(run)  # selected by an earlier evaluation of this run: never re-selected
+    channels = list(cfg.bev.channels)
+    thresholds = _logged_thresholds(run, channels)  # selected by an earlier evaluation of this run: never re-selected
     available: dict[str, list[int]] = {}
     for town, rid in fmt.list_routes(data_dir):
         available.setdefault(town, []).append(rid)
@@ -383,15 +392,15 @@ def evaluate(
         _test_pass(module, cfg, data_dir, cfg.loader.val, "val", run_dir, field="loader.val (threshold selection)")
         thresholds = _select_and_log(mlflow_client, run_id, cfg, module.threshold_curve, run_dir)
     metrics = _test_pass(module, cfg, data_dir, spec, split, run_dir)
-    curve = module.threshold_curve.numpy()  # [T,3] dataset-level IoU at each grid threshold
+    curve = module.threshold_curve.numpy()  # [T,C] dataset-level IoU at each grid threshold
     if thresholds is None:  # this split is the validation routes: select on this very pass
         thresholds = _select_and_log(mlflow_client, run_id, cfg, curve, run_dir)
-    for c, (name, thr) in enumerate(zip(fmt.CHANNELS, thresholds)):
+    for c, (name, thr) in enumerate(zip(channels, thresholds)):
         metrics[f"{split}/iou_{name}_valthr"] = float(curve[_grid_index(grid, thr), c])
     df = module.frame_table.frame()
     from bevbench.training.metrics import summarise_frames
 
-    selected = dict(zip(fmt.CHANNELS, thresholds))
+    selected = dict(zip(channels, thresholds))
     summary = {"run_id": run_id, "split": split, "routes": spec, "checkpoint": str(best), "metrics": metrics,
                "thresholds_valthr": selected, "threshold_routes": cfg.loader.val, **summarise_frames(df)}
 
@@ -404,7 +413,7 @@ def evaluate(
     summary_path = out_dir / SUMMARY_FILE
     fmt.atomic_write_json(summary_path, summary)
     curve_csv = out_dir / CURVE_FILE
-    fmt.atomic_write_text(curve_csv, curve_frame(curve, grid).to_csv(index=False))
+    fmt.atomic_write_text(curve_csv, curve_frame(curve, grid, channels).to_csv(index=False))
 
     from mlflow.entities import Metric
 
@@ -453,12 +462,14 @@ def _test_pass(module, cfg: Config, data_dir: Path, spec: str, split: str, run_d
     return {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith(f"{split}/")}
 
 
-def _logged_thresholds(run) -> list[float] | None:
-    """The run's validation-selected thresholds (params ``eval.threshold_<channel>``), or None if not selected yet."""
+def _logged_thresholds(run, channels=fmt.CHANNELS) -> list[float] | None:
+    """The run's validation-selected thresholds of ``channels`` (params ``eval.threshold_<channel>``), or None if
+    not selected yet."""
     params = run.data.params
-    if not all(k in params for k in THRESHOLD_PARAMS):
+    keys = threshold_params(channels)
+    if not all(k in params for k in keys):
         return None
-    return [float(params[k]) for k in THRESHOLD_PARAMS]
+    return [float(params[k]) for k in keys]
 
 
 def _grid_index(grid: list[float], value: float) -> int:
@@ -470,17 +481,18 @@ def _grid_index(grid: list[float], value: float) -> int:
 
 
 def _select_and_log(mlflow_client, run_id: str, cfg: Config, val_curve, run_dir: Path) -> list[float]:
-    """Select each channel's threshold on the validation IoU curve ``[T,3]``; log params and the selection file."""
+    """Select each channel's threshold on the validation IoU curve ``[T,C]``; log params and the selection file."""
     from mlflow.entities import Param
 
     from bevbench.training.metrics import curve_frame, select_thresholds
 
     grid = [float(v) for v in cfg.train.threshold_grid]
+    channels = list(cfg.bev.channels)
     thresholds = select_thresholds(val_curve, grid, fallback=float(cfg.train.threshold))
-    mlflow_client.log_batch(run_id, params=[Param(k, repr(v)) for k, v in zip(THRESHOLD_PARAMS, thresholds)])
-    table = curve_frame(val_curve, grid)
-    record = {"routes": cfg.loader.val, "grid": grid, "thresholds": dict(zip(fmt.CHANNELS, thresholds)),
-              "iou_vs_threshold": {c: [None if v != v else float(v) for v in table[c]] for c in fmt.CHANNELS}}
+    mlflow_client.log_batch(run_id, params=[Param(k, repr(v)) for k, v in zip(threshold_params(channels), thresholds)])
+    table = curve_frame(val_curve, grid, channels)
+    record = {"routes": cfg.loader.val, "grid": grid, "thresholds": dict(zip(channels, thresholds)),
+              "iou_vs_threshold": {c: [None if v != v else float(v) for v in table[c]] for c in channels}}
     path = run_dir / "eval" / SELECTION_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt.atomic_write_json(path, record)
