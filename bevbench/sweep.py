@@ -4,8 +4,9 @@
 :class:`bevbench.config.SweepConfig`): each entry names a model, camera layout and loss and may carry any
 dotted config override. Every child is trained with :func:`bevbench.training.run.train` and then evaluated with
 :func:`bevbench.training.run.evaluate` on each split of ``cfg.sweep.evaluate`` (study: ``Town01`` = validation
-route 00, ``Town02`` = all Town02 routes), which logs ``{split}/iou_road|iou_lane|iou_route`` and the per-frame
-IoU table to the child run.
+route 00, ``Town02`` = all Town02 routes), which logs ``{split}/iou_road|iou_lane|iou_route`` (and
+``iou_vehicle`` / ``iou_pedestrian`` for an entry whose ``bev.channels`` has them) and the per-frame IoU table to
+the child run.
 
 Resuming (the sweep can be SIGKILLed at any moment and the same command rerun):
 
@@ -455,7 +456,8 @@ def _print_table(console, children: list[dict], splits) -> None:
     table = Table(title="sweep results (IoU)")
     table.add_column("run")
     table.add_column("seed", justify="right")
-    cols = [(s, c) for s, _ in splits for c in ("road", "lane", "route")]
+    extra = [c for c in ("vehicle", "pedestrian") if any(f"{s}/iou_{c}" in ch["metrics"] for ch in children for s, _ in splits)]
+    cols = [(s, c) for s, _ in splits for c in ("road", "lane", "route", *extra)]  # optional channels where trained
     for s, c in cols:
         table.add_column(f"{s} {c}", justify="right")
     for ch in children:

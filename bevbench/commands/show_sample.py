@@ -5,7 +5,7 @@ import argparse
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("show-sample", help="draw one frame: camera images, trajectory raster and the 3 BEV targets (paper Fig. 3)")
+    p = subparsers.add_parser("show-sample", help="draw one frame: camera images, trajectory raster and the BEV targets (paper Fig. 3; vehicle / pedestrian too when stored)")
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--frame", type=int, required=True, help="frame number within the route")
     p.add_argument("--town", default=None, help="town (default: the first town in the dataset)")

@@ -13,7 +13,8 @@ def show_sample(root: str | Path, frame: int, out: str | Path, *, town: str | No
     """Draw frame ``frame`` of (``town``, ``route``) (default: the dataset's first route) to the PNG ``out``.
 
     Top row: the camera images in rig order; bottom row: the trajectory raster (model input) and the road,
-    lane and route targets, each positive in its own colour on a dark background (:data:`PANEL_COLOURS`),
+    lane and route targets, then every further stored channel (the manifest's ``bev_channels``: vehicle,
+    pedestrian), each positive in its own colour on a dark background (:data:`PANEL_COLOURS`),
     with the ego as a thin red arrowhead. Unknown town/route/frame is a :class:`BevbenchError` naming what exists.
     """
     import matplotlib
@@ -44,11 +45,12 @@ def show_sample(root: str | Path, frame: int, out: str | Path, *, town: str | No
         raise BevbenchError(f"no frame {frame}; frames are 0..{int(index['frame'].max())}", path=rdir / fmt.INDEX, field="--frame")
     row = rows.iloc[0]
     images = {cam: fmt.read_image(fmt.image_path(rdir, cam, frame)) for cam in cal}
-    bev = fmt.read_bev(fmt.bev_path(rdir, frame))
+    stored = _stored_channels(root)
+    bev = fmt.read_bev(fmt.bev_path(rdir, frame), channels=stored, stored=stored)  # [C,h,w]
     traj = fmt.read_trajectory(fmt.trajectory_path(rdir, frame))
 
     n_cam = len(images)
-    cols = max(n_cam, 4)
+    cols = max(n_cam, 1 + len(stored))
     fig, axes = plt.subplots(2, cols, figsize=(3.2 * cols, 6.0), gridspec_kw={"height_ratios": [1.0, 1.6]})
     axes = np.atleast_2d(axes)
     for ax in axes.ravel():
@@ -59,8 +61,8 @@ def show_sample(root: str | Path, frame: int, out: str | Path, *, town: str | No
     # every binary panel the same way: positive = the channel's colour on a dark background
     res = _bev_resolution(root)
     ego_px = _ego_offset(root, bev.shape[1])
-    panels = [("trajectory (input)", traj, PANEL_COLOURS["trajectory"]), ("road", bev[0], PANEL_COLOURS["road"]),
-              ("lane markings", bev[1], PANEL_COLOURS["lane"]), ("planned route", bev[2], PANEL_COLOURS["route"])]
+    panels = [("trajectory (input)", traj, PANEL_COLOURS["trajectory"])]
+    panels += [(PANEL_TITLES.get(c, c), bev[i], PANEL_COLOURS[c]) for i, c in enumerate(stored)]
     for ax, (title, m, colour) in zip(axes[1], panels):
         ax.imshow(binary_panel(m, colour), interpolation="nearest")
         h, w = m.shape
@@ -85,7 +87,9 @@ def show_sample(root: str | Path, frame: int, out: str | Path, *, town: str | No
 
 
 #: RGB (0..1) of a positive pixel per panel; the background is :data:`PANEL_BACKGROUND`
-PANEL_COLOURS = {"trajectory": (0.95, 0.95, 0.95), "road": (0.62, 0.66, 0.72), "lane": (1.0, 0.82, 0.25), "route": (0.24, 0.86, 0.59)}
+PANEL_COLOURS = {"trajectory": (0.95, 0.95, 0.95), "road": (0.62, 0.66, 0.72), "lane": (1.0, 0.82, 0.25), "route": (0.24, 0.86, 0.59),
+                 "vehicle": (0.30, 0.60, 1.0), "pedestrian": (0.95, 0.35, 0.95)}
+PANEL_TITLES = {"lane": "lane markings", "route": "planned route", "vehicle": "vehicles", "pedestrian": "pedestrians"}
 PANEL_BACKGROUND = (0.07, 0.08, 0.10)
 EGO_COLOUR = "#ff3b3b"
 
@@ -94,6 +98,15 @@ def binary_panel(mask: np.ndarray, colour: tuple[float, float, float], backgroun
     """A {0,1} mask [h,w] -> RGB float [h,w,3]: ``colour`` where positive, ``background`` elsewhere."""
     m = (np.asarray(mask) > 0)[..., None]
     return np.where(m, np.asarray(colour, float), np.asarray(background, float))
+
+
+def _stored_channels(root: Path) -> list[str]:
+    """The dataset's stored BEV channels (manifest ``bev_channels``; the study's three without a manifest)."""
+    try:
+        meta = fmt.read_manifest(root)
+    except BevbenchError:
+        return list(fmt.CHANNELS)
+    return fmt.manifest_bev_channels(meta, root / fmt.MANIFEST)
 
 
 def _bev_resolution(root: Path) -> float:

@@ -240,7 +240,8 @@ def build_report(
         if loaded:
             inf = run_inference(loaded, data, town, result.route, result.frame)
             title = f"{town} route {result.route:02d}, frame {result.frame}"
-            _save_fig(result, "inference_grid.png", F.inference_grid(inf["images"], inf["cameras"], inf["trajectory"], inf["gt"], inf["preds"], inf["ious"], title))
+            _save_fig(result, "inference_grid.png", F.inference_grid(inf["images"], inf["cameras"], inf["trajectory"], inf["gt"], inf["preds"], inf["ious"], title,
+                                                                     channels=inf["channels"], pred_channels=inf["pred_channels"]))
             params, fps = measure_speed(loaded, data, town, result.route, speed_frames)
             eff = T.efficiency_table(iou, params, fps)
             _write_table(result, "efficiency", eff, f"Parameters and frames/s at batch 1 beside mean IoU on {town}", digits={"Params (M)": 2, "Frames/s": 1}, tex=False)

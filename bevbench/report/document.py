@@ -87,6 +87,7 @@ def report_md(result: ReportResult, ci_note: str) -> str:
         + (f"Rows in italics marked (study) are the study's own {reference.TABLES[t]}; `<channel> Δ` is our value minus "
            "the study's for the same model (blank where the study has no such model). " if t in reference.TABLES else
            f"The study reports no values for {t}. ")
+        + _extra_channels_note(result.tables["iou"])
         + "Also as [LaTeX](iou.tex) and [CSV](iou.csv).",
         "",
         T.to_markdown(result.tables["iou"]),
@@ -162,6 +163,15 @@ def report_md(result: ReportResult, ci_note: str) -> str:
     if result.notes:
         parts += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
     return "\n".join(parts) + "\n"
+
+
+def _extra_channels_note(iou: pd.DataFrame) -> str:
+    """A sentence on the optional channels' columns (Vehicle, Pedestrian) when the table has them, else ''."""
+    extra = [h for h in T.EXTRA_IOU_COLUMNS if h in iou.columns]
+    if not extra:
+        return ""
+    return (f"{' and '.join(extra)}: the optional dynamic BEV channel{'s' if len(extra) > 1 else ''} (`bev.channels`), for the runs "
+            "that trained them (`–` elsewhere; the study has no such channels). ")
 
 
 # ----------------------------------------------------------------------------------------------- findings

@@ -17,10 +17,15 @@ import pandas as pd
 from matplotlib.patches import Patch
 
 from bevbench.data.format import SEGMENTS, atomic_write_bytes
-from bevbench.report.tables import IOU_COLUMNS, MODEL_ORDER
+from bevbench.report.tables import EXTRA_IOU_COLUMNS, IOU_COLUMNS, MODEL_ORDER, iou_columns
 
-#: RGB in [0,1] of each BEV channel in composites (road, lane, route), drawn in that order (later on top).
-CHANNEL_COLORS = {"road": (0.62, 0.62, 0.66), "lane": (1.0, 0.85, 0.1), "route": (0.85, 0.1, 0.35)}
+#: RGB in [0,1] of each BEV channel in composites (road, lane, route, then the optional vehicle, pedestrian),
+#: drawn in that order (later on top).
+CHANNEL_COLORS = {"road": (0.62, 0.62, 0.66), "lane": (1.0, 0.85, 0.1), "route": (0.85, 0.1, 0.35),
+                  "vehicle": (0.2, 0.55, 1.0), "pedestrian": (0.2, 0.9, 0.85)}
+#: Legend names of the channels.
+CHANNEL_NAMES = {"road": "road", "lane": "lane markings", "route": "planned route", "vehicle": "vehicles", "pedestrian": "pedestrians"}
+STUDY_CHANNELS = ("road", "lane", "route")
 #: Segment type colours, used on the route IoU plot and the town map alike.
 SEGMENT_COLORS = {"straight": "#4C72B0", "turn": "#DD8452", "junction": "#55A868"}
 _MODEL_PALETTE = plt.get_cmap("tab10").colors
@@ -52,18 +57,21 @@ def png_is_nonblank(path: str | Path, min_std: float = 5.0) -> bool:
     return img is not None and min(img.shape) > 16 and float(img.std()) > min_std
 
 
-def bev_composite(bev: np.ndarray) -> np.ndarray:
-    """BEV channels {0,1} [3,h,w] (road, lane, route) -> RGB float [h,w,3] on a dark background."""
+def bev_composite(bev: np.ndarray, channels: Sequence[str] | None = None) -> np.ndarray:
+    """BEV channels {0,1} [C,h,w] named by ``channels`` (default road, lane, route) -> RGB float [h,w,3] on a dark
+    background, each channel in its :data:`CHANNEL_COLORS` colour in that order (later on top)."""
     bev = np.asarray(bev) > 0
+    names = list(channels) if channels is not None else list(STUDY_CHANNELS)
     out = np.full((*bev.shape[1:], 3), 0.1)
-    for ch, name in enumerate(("road", "lane", "route")):
-        out[bev[ch]] = CHANNEL_COLORS[name]
+    for name in CHANNEL_COLORS:
+        if name in names:
+            out[bev[names.index(name)]] = CHANNEL_COLORS[name]
     return out
 
 
-def _channel_legend() -> list[Patch]:
-    names = {"road": "road", "lane": "lane markings", "route": "planned route"}
-    return [Patch(color=CHANNEL_COLORS[k], label=v) for k, v in names.items()]
+def _channel_legend(channels: Sequence[str] | None = None) -> list[Patch]:
+    names = list(channels) if channels is not None else list(STUDY_CHANNELS)
+    return [Patch(color=CHANNEL_COLORS[k], label=CHANNEL_NAMES.get(k, k)) for k in names]
 
 
 def inference_grid(
@@ -74,12 +82,15 @@ def inference_grid(
     preds: Mapping[str, np.ndarray],
     ious: Mapping[str, Mapping[str, float]] | None = None,
     title: str = "",
+    channels: Sequence[str] | None = None,
+    pred_channels: Mapping[str, Sequence[str]] | None = None,
 ):
     """Paper Figures 5/6: the inputs (camera images, trajectory raster) above ground truth and each prediction.
 
-    ``images``: RGB uint8 [H,W,3] per camera; ``trajectory`` {0,1} [h,w]; ``gt`` {0,1} [3,h,w];
-    ``preds`` label -> {0,1} [3,h,w]; ``ious`` label -> {"Road": x, "Trajectory": y, "Lane": z} shown under
-    each prediction. BEV panels are forward-up with the ego marked.
+    ``images``: RGB uint8 [H,W,3] per camera; ``trajectory`` {0,1} [h,w]; ``gt`` {0,1} [C,h,w] of ``channels``
+    (default road, lane, route; vehicle / pedestrian get their own colours); ``preds`` label -> {0,1} [C',h,w]
+    of ``pred_channels[label]`` (default ``channels``); ``ious`` label -> {"Road": x, "Trajectory": y, "Lane": z,
+    ...} shown under each prediction. BEV panels are forward-up with the ego marked.
     """
     n_bev = 1 + len(preds)
     width = max(2.6 * n_bev, 3.2 * (len(images) + 1))
@@ -100,15 +111,18 @@ def inference_grid(
 
     baxes = np.atleast_1d(bottom.subplots(1, n_bev))
     h, w = np.asarray(gt).shape[1:]
-    panels = [("ground truth", gt, None)] + [(label, p, (ious or {}).get(label)) for label, p in preds.items()]
-    for ax, (name, bev, iou) in zip(baxes, panels):
-        ax.imshow(bev_composite(bev), interpolation="nearest")
+    pred_channels = pred_channels or {}
+    panels = [("ground truth", gt, None, channels)]
+    panels += [(label, p, (ious or {}).get(label), pred_channels.get(label, channels)) for label, p in preds.items()]
+    for ax, (name, bev, iou, names) in zip(baxes, panels):
+        ax.imshow(bev_composite(bev, names), interpolation="nearest")
         ax.set_title(name, fontweight="bold" if name == "ground truth" else None)
         if iou:
             ax.set_xlabel("\n".join(f"{k} IoU {v:.2f}" for k, v in iou.items()), fontsize=10)
         ax.set_xticks([])
         ax.set_yticks([])
-    bottom.legend(handles=_channel_legend(), loc="outside lower center", ncols=3, frameon=False)  # below the IoU captions
+    legend = _channel_legend(channels)
+    bottom.legend(handles=legend, loc="outside lower center", ncols=len(legend), frameon=False)  # below the IoU captions
     bottom.suptitle("BEV (forward up): ground truth and predictions", fontsize=12, fontweight="bold")
     if title:
         fig.suptitle(title, fontsize=13)
@@ -246,15 +260,16 @@ def route_iou(
         ax.legend(loc="best", markerscale=1.5)
     else:
         ax.text(0.5, 0.5, "no dataset: route poses unknown", ha="center", va="center", transform=ax.transAxes)
-    # --- IoU along the route
-    axes = right.subplots(3, 1, sharex=True)
+    # --- IoU along the route: one row per channel (the study's three, then vehicle / pedestrian when present)
+    headings = iou_columns(per_frame)
+    axes = np.atleast_1d(right.subplots(len(headings), 1, sharex=True))
     xcol = "s_m" if "s_m" in per_frame.columns and per_frame["s_m"].notna().all() else "frame"
     ref = per_frame.drop_duplicates("frame").sort_values(xcol)
     if dense is not None and xcol == "s_m":  # true segment extents along the route
         ref = dense.sort_values("s_m")
     spans = _segment_runs(ref[xcol].to_numpy(dtype=float), ref["segment"].astype(str).tolist())
     present = [s for s in SEGMENTS if any(sp[2] == s for sp in spans)]
-    for ax, (heading, key) in zip(axes, IOU_COLUMNS.items()):
+    for ax, (heading, key) in zip(axes, headings.items()):
         for lo, hi, seg in spans:
             ax.axvspan(lo, hi, color=SEGMENT_COLORS.get(seg, "0.9"), alpha=0.18, lw=0)
         for label in models:
@@ -278,12 +293,13 @@ def segment_bars(table: pd.DataFrame):
     """IoU per segment type (x) and model (bars), one panel per channel. ``table`` from ``tables.segment_table``."""
     segs = [s for s in SEGMENTS if f"{s} Road" in table.columns]
     models = list(table.index)
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6), sharey=True, layout="constrained")
+    headings = list(IOU_COLUMNS) + [h for h in EXTRA_IOU_COLUMNS if any(f"{s} {h}" in table.columns for s in segs)]
+    fig, axes = plt.subplots(1, len(headings), figsize=(16 * len(headings) / 3, 4.6), sharey=True, layout="constrained")
     width = 0.8 / max(len(models), 1)
     x = np.arange(len(segs))
-    for ax, heading in zip(axes, IOU_COLUMNS):
+    for ax, heading in zip(axes, headings):
         for i, label in enumerate(models):
-            vals = [table.at[label, f"{s} {heading}"] for s in segs]
+            vals = [table.at[label, f"{s} {heading}"] if f"{s} {heading}" in table.columns else np.nan for s in segs]
             ax.bar(x - 0.4 + width * (i + 0.5), vals, width, color=model_color(label), label=label)
         ax.set_xticks(x, [f"{s}\n({int(table[f'{s} frames'].max())} frames)" if f"{s} frames" in table else s for s in segs])
         ax.set_title(f"{heading} IoU")
@@ -316,12 +332,14 @@ def iou_threshold(curves: pd.DataFrame, selected: pd.DataFrame, fixed: float = 0
     """Dataset-level IoU against the threshold, one panel per channel, one line per model; the fixed threshold
     as a dashed vertical line and each model's validation-selected threshold as a diamond on its curve.
 
-    ``curves``: columns label, threshold, road, lane, route (the mean over seeds, ``thresholds.curve_means``);
-    ``selected``: label -> road, lane, route thresholds (``thresholds.selected_thresholds``; NaN: none marked).
+    ``curves``: columns label, threshold, road, lane, route (the mean over seeds, ``thresholds.curve_means``; a
+    vehicle / pedestrian column adds a panel); ``selected``: label -> road, lane, route ... thresholds
+    (``thresholds.selected_thresholds``; NaN: none marked).
     """
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8), sharey=True, layout="constrained")
+    headings = iou_columns(curves, "{key}")
+    fig, axes = plt.subplots(1, len(headings), figsize=(16 * len(headings) / 3, 4.8), sharey=True, layout="constrained")
     labels = [m for m in MODEL_ORDER if m in set(curves["label"])] + sorted(set(curves["label"]) - set(MODEL_ORDER))
-    for ax, (heading, key) in zip(axes, IOU_COLUMNS.items()):
+    for ax, (heading, key) in zip(axes, headings.items()):
         for label in labels:
             sub = curves[curves["label"] == label].sort_values("threshold")
             x, y = sub["threshold"].to_numpy(float), sub[key].to_numpy(float)

@@ -57,6 +57,7 @@ class Loaded:
     cameras: list[str]
     image_size: tuple[int, int]
     threshold: float
+    channels: tuple[str, ...] = tuple(fmt.CHANNELS)  # the BEV channels the network predicts (its bev.channels)
 
 
 def load_models(sweep: Sweep, runs: pd.DataFrame, cache: Path, notes: list[str]) -> dict[str, Loaded]:
@@ -73,7 +74,8 @@ def load_models(sweep: Sweep, runs: pd.DataFrame, cache: Path, notes: list[str])
             continue
         module = load_checkpoint(ckpt)
         cfg = module.cfg
-        out[label] = Loaded(module, camera_names(cfg.loader), (int(cfg.loader.image_height), int(cfg.loader.image_width)), float(cfg.train.threshold))
+        out[label] = Loaded(module, camera_names(cfg.loader), (int(cfg.loader.image_height), int(cfg.loader.image_width)), float(cfg.train.threshold),
+                            tuple(cfg.bev.channels))
     return out
 
 
@@ -82,29 +84,34 @@ def _datasets(data_dir: Path, town: str, route: int, models: dict[str, Loaded]):
 
     cache: dict[tuple, Any] = {}
     for m in models.values():
-        key = (tuple(m.cameras), m.image_size)
+        key = (tuple(m.cameras), m.image_size, tuple(m.channels))
         if key not in cache:
-            cache[key] = RouteDataset(data_dir, town, route, m.cameras, m.image_size)
+            cache[key] = RouteDataset(data_dir, town, route, m.cameras, m.image_size, channels=list(m.channels))
     return cache
 
 
 def run_inference(models: dict[str, Loaded], data_dir: Path, town: str, route: int, frame: int) -> dict[str, Any]:
-    """Each model's prediction {0,1} [3,h,w] on one frame, its per-frame IoU, and the frame's raw inputs."""
+    """Each model's prediction {0,1} [C,h,w] on one frame (C = its ``bev.channels``; ``pred_channels`` names them),
+    its per-frame IoU per channel, and the frame's raw inputs (``gt`` of every channel some model predicts,
+    ``channels`` naming them)."""
     import torch
 
     from bevbench.data.dataset import collate_batch
     from bevbench.training.metrics import per_frame_iou
 
     datasets = _datasets(data_dir, town, route, models)
-    preds, ious = {}, {}
+    preds, ious, pred_channels = {}, {}, {}
+    headings = {**T.IOU_COLUMNS, **T.EXTRA_IOU_COLUMNS}
     for label, m in models.items():
-        ds = datasets[(tuple(m.cameras), m.image_size)]
+        ds = datasets[(tuple(m.cameras), m.image_size, tuple(m.channels))]
         batch = collate_batch([ds[ds.frames.index(frame)]])
         with torch.inference_mode():
-            probs = torch.sigmoid(m.module(batch).float())  # [1,3,h,w]
-        preds[label] = (probs[0] > m.threshold).numpy().astype(np.uint8)  # [3,h,w]
-        iou = per_frame_iou(probs, batch["bev"], m.threshold)[0].tolist()  # [3] road, lane, route
-        ious[label] = {h: iou[fmt.CHANNELS.index(k)] for h, k in T.IOU_COLUMNS.items()}
+            probs = torch.sigmoid(m.module(batch).float())  # [1,C,h,w]
+        preds[label] = (probs[0] > m.threshold).numpy().astype(np.uint8)  # [C,h,w]
+        pred_channels[label] = list(m.channels)
+        iou = per_frame_iou(probs, batch["bev"], m.threshold)[0].tolist()  # [C] in m.channels order
+        ious[label] = {h: iou[m.channels.index(k)] for h, k in headings.items() if k in m.channels}
+    channels = [c for c in (*fmt.CHANNELS, *T.EXTRA_IOU_COLUMNS.values()) if any(c in m.channels for m in models.values())]
     # raw inputs at the stored size (all cameras of the widest rig among the models)
     rdir = fmt.route_dir(data_dir, town, route)
     cams = max((m.cameras for m in models.values()), key=len)
@@ -113,8 +120,10 @@ def run_inference(models: dict[str, Loaded], data_dir: Path, town: str, route: i
         "images": images,
         "cameras": cams,
         "trajectory": fmt.read_trajectory(fmt.trajectory_path(rdir, frame)),
-        "gt": fmt.read_bev(fmt.bev_path(rdir, frame)),
+        "gt": fmt.read_bev(fmt.bev_path(rdir, frame), channels=channels),  # [C,h,w] of `channels`
+        "channels": channels,
         "preds": preds,
+        "pred_channels": pred_channels,
         "ious": ious,
     }
 
@@ -129,7 +138,7 @@ def measure_speed(models: dict[str, Loaded], data_dir: Path, town: str, route: i
     datasets = _datasets(data_dir, town, route, models)
     params, fps = {}, {}
     for label, m in models.items():
-        ds = datasets[(tuple(m.cameras), m.image_size)]
+        ds = datasets[(tuple(m.cameras), m.image_size, tuple(m.channels))]
         n = min(frames, len(ds))
         batches = [collate_batch([ds[i]]) for i in range(n)]
         params[label] = int(sum(p.numel() for p in m.module.net.parameters()))

@@ -27,8 +27,8 @@ def summary_text(town: str, iou: pd.DataFrame, seg: pd.DataFrame | None, eff: pd
     lines = [f"Summary on {town} ({len(iou)} models):", ""]
     heads = list(T.IOU_COLUMNS)
     iou = iou.copy()
-    iou["Mean"] = iou[heads].mean(axis=1)
-    for col in heads:
+    iou["Mean"] = iou[heads].mean(axis=1)  # of the study's three channels
+    for col in T.iou_headings(iou):
         s = iou[col].dropna().sort_values(ascending=False)
         if s.empty:
             continue

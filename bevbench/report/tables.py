@@ -22,8 +22,27 @@ from bevbench.data.format import SEGMENTS
 
 #: The six models of the study in the paper's table order.
 MODEL_ORDER = ("cvt-focal-3cam", "cvt-l1-3cam", "cvt-focal-4cam", "cvt-l1-4cam", "unet-focal-4cam", "unet-l1-4cam")
-#: Table columns (paper headings) -> channel key of the metrics (``{split}/iou_<key>``).
+#: Table columns (paper headings) -> channel key of the metrics (``{split}/iou_<key>``): the study's three.
 IOU_COLUMNS = {"Road": "road", "Trajectory": "route", "Lane": "lane"}
+#: The optional BEV channels' columns (``bev.channels``), shown after the study's three wherever runs carry them.
+EXTRA_IOU_COLUMNS = {"Vehicle": "vehicle", "Pedestrian": "pedestrian"}
+
+
+def iou_columns(frame: pd.DataFrame | None = None, template: str = "iou_{key}") -> dict[str, str]:
+    """Headings -> channel keys of a table: the study's three (:data:`IOU_COLUMNS`), then each optional channel
+    (:data:`EXTRA_IOU_COLUMNS`) whose column ``template.format(key=...)`` exists in ``frame`` with a value."""
+    out = dict(IOU_COLUMNS)
+    if frame is not None:
+        for heading, key in EXTRA_IOU_COLUMNS.items():
+            col = template.format(key=key)
+            if col in frame.columns and frame[col].notna().any():
+                out[heading] = key
+    return out
+
+
+def iou_headings(table: pd.DataFrame) -> dict[str, str]:
+    """Headings -> keys of the IoU columns a built table has (the study's three, then any optional one present)."""
+    return {h: k for h, k in {**IOU_COLUMNS, **EXTRA_IOU_COLUMNS}.items() if h in table.columns}
 #: Column suffixes of differences: shown signed, blank where undefined, never bold.
 SIGNED = (" Δ", " gain")
 
@@ -62,15 +81,17 @@ def iou_table(runs: pd.DataFrame, split: str, confidence: float = 0.95, suffix: 
 
     ``runs`` has one row per child run with a ``label`` column and the summary metrics
     ``metrics.{split}/iou_road|iou_lane|iou_route`` (as ``mlflow.search_runs`` returns them; with ``suffix``,
-    e.g. ``_valthr``, the metrics ``iou_road{suffix}`` ... instead). Returns a frame
-    indexed by label (paper order) with, per heading in :data:`IOU_COLUMNS`, the columns ``<Heading>``
+    e.g. ``_valthr``, the metrics ``iou_road{suffix}`` ... instead), and ``iou_vehicle`` / ``iou_pedestrian`` where
+    runs trained those channels. Returns a frame indexed by label (paper order) with, per heading of
+    :func:`iou_columns` (the study's three first, then Vehicle / Pedestrian when present), the columns ``<Heading>``
     (mean), ``<Heading> ci`` (half-width, NaN with one seed) and ``<Heading> n`` (seeds with a value).
     """
     rows = []
+    headings = iou_columns(runs, f"metrics.{split}/iou_{{key}}{suffix}")
     for label in order_models(runs["label"]):
         sub = runs[runs["label"] == label]
         row: dict[str, object] = {"model": label}
-        for heading, key in IOU_COLUMNS.items():
+        for heading, key in headings.items():
             col = f"metrics.{split}/iou_{key}{suffix}"
             vals = sub[col].tolist() if col in sub.columns else []
             mean, half, n = mean_ci(vals, confidence)
@@ -82,30 +103,36 @@ def iou_table(runs: pd.DataFrame, split: str, confidence: float = 0.95, suffix: 
 def frame_table(per_frame: pd.DataFrame, route: int, frame: int) -> pd.DataFrame:
     """IoU of each model on one frame (paper Table 1).
 
-    ``per_frame`` has columns label, route, frame, iou_road, iou_lane, iou_route (several seeds of a model
-    are averaged). Returns a frame indexed by label with the columns of :data:`IOU_COLUMNS`.
+    ``per_frame`` has columns label, route, frame, iou_road, iou_lane, iou_route (and iou_vehicle ... where
+    trained; several seeds of a model are averaged). Returns a frame indexed by label with the columns of
+    :func:`iou_columns`.
     """
+    headings = iou_columns(per_frame)
     sel = per_frame[(per_frame["route"] == route) & (per_frame["frame"] == frame)]
-    out = sel.groupby("label")[[f"iou_{k}" for k in IOU_COLUMNS.values()]].mean()
-    out.columns = list(IOU_COLUMNS)
+    out = sel.groupby("label")[[f"iou_{k}" for k in headings.values()]].mean()
+    out.columns = list(headings)
     out = out.loc[order_models(out.index)]
     out.index.name = "model"
     return out
 
 
 def segment_table(per_frame: pd.DataFrame) -> pd.DataFrame:
-    """Mean IoU per model and segment type (straight / turn / junction), averaged over the three channels too.
+    """Mean IoU per model and segment type (straight / turn / junction), averaged over the study's three channels
+    too.
 
-    Returns a frame indexed by label with columns ``<segment> <Heading>`` (e.g. ``turn Road``), ``<segment>
-    mean`` and ``<segment> frames`` (frame count, per seed) for every segment type present.
+    Returns a frame indexed by label with columns ``<segment> <Heading>`` (e.g. ``turn Road``; also ``turn Vehicle``
+    ... where trained), ``<segment> mean`` (of the study's three) and ``<segment> frames`` (frame count, per seed)
+    for every segment type present.
     """
+    headings = iou_columns(per_frame)
     cols = [f"iou_{k}" for k in IOU_COLUMNS.values()]
+    all_cols = [f"iou_{k}" for k in headings.values()]
     out = pd.DataFrame(index=pd.Index(order_models(per_frame["label"]), name="model"))
     for seg in [s for s in SEGMENTS if (per_frame["segment"] == s).any()]:
         sub = per_frame[per_frame["segment"] == seg]
         g = sub.groupby("label")
-        means = g[cols].mean()
-        for heading, key in IOU_COLUMNS.items():
+        means = g[all_cols].mean()
+        for heading, key in headings.items():
             out[f"{seg} {heading}"] = means[f"iou_{key}"]
         out[f"{seg} mean"] = means[cols].mean(axis=1)
         out[f"{seg} frames"] = (g.size() / g["seed"].nunique()).round().astype(int) if "seed" in sub else g.size()
@@ -113,12 +140,13 @@ def segment_table(per_frame: pd.DataFrame) -> pd.DataFrame:
 
 
 def efficiency_table(iou: pd.DataFrame, params: dict[str, int], fps: dict[str, float]) -> pd.DataFrame:
-    """Parameters (millions) and measured frames/s at batch 1 beside the mean IoU over the three channels."""
+    """Parameters (millions) and measured frames/s at batch 1 beside the mean IoU over the study's three channels
+    (and each channel's IoU, optional ones included)."""
     out = pd.DataFrame(index=iou.index.copy())
     out["Params (M)"] = [params.get(m, math.nan) / 1e6 for m in out.index]
     out["Frames/s"] = [fps.get(m, math.nan) for m in out.index]
     out["Mean IoU"] = iou[list(IOU_COLUMNS)].mean(axis=1)
-    for heading in IOU_COLUMNS:
+    for heading in iou_headings(iou):
         out[heading] = iou[heading]
     return out
 

@@ -12,7 +12,7 @@ import math
 
 import pandas as pd
 
-from bevbench.report.tables import IOU_COLUMNS, iou_table, order_models
+from bevbench.report.tables import EXTRA_IOU_COLUMNS, IOU_COLUMNS, iou_headings, iou_table, order_models
 
 SUFFIX = "_valthr"
 #: Param of a run holding the threshold selected for a channel key.
@@ -30,10 +30,11 @@ def fixed_threshold(runs: pd.DataFrame) -> float:
 
 
 def selected_thresholds(runs: pd.DataFrame) -> pd.DataFrame:
-    """Mean selected threshold per model label (rows, paper order) and channel key (columns road, lane, route);
-    NaN where a run lacks the param."""
+    """Mean selected threshold per model label (rows, paper order) and channel key (columns road, lane, route,
+    and vehicle / pedestrian where some run carries their param); NaN where a run lacks the param."""
     out = pd.DataFrame(index=pd.Index(order_models(runs["label"]), name="model"))
-    for key in IOU_COLUMNS.values():
+    keys = list(IOU_COLUMNS.values()) + [k for k in EXTRA_IOU_COLUMNS.values() if THRESHOLD_PARAM.format(key=k) in runs.columns]
+    for key in keys:
         col = THRESHOLD_PARAM.format(key=key)
         vals = pd.to_numeric(runs[col], errors="coerce") if col in runs.columns else pd.Series(math.nan, index=runs.index)
         out[key] = vals.groupby(runs["label"]).mean().reindex(out.index)
@@ -55,17 +56,19 @@ def valthr_table(runs: pd.DataFrame, split: str) -> pd.DataFrame | None:
     table = iou_table(runs, split, suffix=SUFFIX)
     fixed = iou_table(runs, split)
     thr = selected_thresholds(runs)
-    for heading, key in IOU_COLUMNS.items():
-        table[f"{heading} thr"] = thr[key].reindex(table.index)
-    for heading in IOU_COLUMNS:
-        table[f"{heading} gain"] = table[heading] - fixed[heading].reindex(table.index)
+    headings = iou_headings(table)
+    for heading, key in headings.items():
+        table[f"{heading} thr"] = thr[key].reindex(table.index) if key in thr.columns else math.nan
+    for heading in headings:
+        table[f"{heading} gain"] = table[heading] - (fixed[heading].reindex(table.index) if heading in fixed.columns else math.nan)
     return table
 
 
 def curve_means(curves: pd.DataFrame) -> pd.DataFrame:
     """IoU against threshold per model label: the mean over seeds at each threshold (columns label, threshold,
-    road, lane, route), from :func:`bevbench.report.data.threshold_curves`."""
-    keys = list(IOU_COLUMNS.values())
+    road, lane, route, and vehicle / pedestrian when some run has them), from
+    :func:`bevbench.report.data.threshold_curves`."""
+    keys = list(IOU_COLUMNS.values()) + [k for k in EXTRA_IOU_COLUMNS.values() if k in curves.columns and curves[k].notna().any()]
     if curves.empty:
         return pd.DataFrame(columns=["label", "threshold", *keys])
     c = curves.assign(threshold=curves["threshold"].round(6))
