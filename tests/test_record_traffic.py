@@ -7,7 +7,6 @@ Two fakes, as in test_record.py / test_record_server.py: :class:`TrafficServer` 
 from __future__ import annotations
 
 import fnmatch
-import inspect
 import itertools
 import json
 import math
@@ -55,8 +54,6 @@ STREET_XODR = """<?xml version="1.0" standalone="yes"?>
   </road>
 </OpenDRIVE>
 """
-
-SUPPORTS_EXTRA_CHANNELS = "bev_extra" in inspect.getsource(fmt)  # format.write_frame stores C > 3 channels
 
 
 # ==================================================================================== recorder-level fake
@@ -133,14 +130,13 @@ class NoTrafficServer(FakeServer):
 
 @pytest.fixture
 def written_bevs(monkeypatch):
-    """Every BEV array the recorder hands to format.write_frame; C > 3 arrays are stored whole where the format
-    supports them (bev_extra/), else their first three channels (the study's PNG)."""
+    """Every BEV array [C,h,w] the recorder hands to format.write_frame (which stores it: C > 3 in bev_extra/)."""
     seen: list[np.ndarray] = []
     real = fmt.write_frame
 
     def spy(rdir, frame, images, bev, trajectory, *a, **kw):
         seen.append(np.array(bev))
-        return real(rdir, frame, images, bev if SUPPORTS_EXTRA_CHANNELS else np.asarray(bev)[:3], trajectory, *a, **kw)
+        return real(rdir, frame, images, bev, trajectory, *a, **kw)
 
     monkeypatch.setattr(fmt, "write_frame", spy)
     return seen
@@ -245,6 +241,23 @@ def test_resume_respawns_with_the_same_seed_and_refuses_other_traffic(tmp_path):
     server, results = run_job(tmp_path, cfg, server=TrafficServer(), spacing_m=4.0)
     assert server.plans[0].seed == 5 and server.plans[0].vehicles == 6 and all(r.frames == 22 for r in results)
     assert server.alive["vehicles"] == 0
+
+
+def test_resumed_dynamic_channels_check_clean(tmp_path):
+    """A killed recording with dynamic channels resumes into a dataset check-data accepts (bev_extra checksummed,
+    the first process's frames too) and the loader reads back the channels written."""
+    from bevbench.data.check import check_dataset
+
+    cfg = small_config(**{"generate.vehicles_per_km": 3.0, "bev.channels": ["road", "lane", "route", "vehicle", "pedestrian"]})
+    with pytest.raises(ServerLost):
+        run_job(tmp_path, cfg, server=TrafficServer(fail_at_tick=30), spacing_m=4.0)
+    run_job(tmp_path, cfg, server=TrafficServer(), spacing_m=4.0)
+    problems, _counts = check_dataset(tmp_path, decode=True)
+    assert not problems
+    assert fmt.manifest_bev_channels(fmt.read_manifest(tmp_path)) == ["road", "lane", "route", "vehicle", "pedestrian"]
+    rdir = fmt.route_dir(tmp_path, "Town01", 0)
+    bev = fmt.read_bev(fmt.bev_path(rdir, 3), channels=["vehicle", "pedestrian"], stored=cfg.bev.channels)
+    assert np.argwhere(bev[0]).tolist() == [[r, c] for r in range(24, 28) for c in range(26, 29)] and np.argwhere(bev[1]).tolist() == [[33, 21]]
 
 
 def test_without_traffic_nothing_is_spawned_and_the_output_is_unchanged(tmp_path):

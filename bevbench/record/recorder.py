@@ -10,14 +10,19 @@ Flow of :func:`record`:
    and the town is built from that file with :func:`bevbench.towns.load_town` -- the BEV ground truth of a
    recorded dataset goes through the same town layer as a generated one;
 2. routes from the routes file (:func:`bevbench.towns.load_routes`, densified at 1 m), weather per route;
-3. synchronous mode with ``record.fixed_delta_s``, the ego and the config's camera rig;
+3. synchronous mode with ``record.fixed_delta_s``, the ego, moving traffic when ``generate.vehicles_per_km`` /
+   ``generate.pedestrians_per_km`` ask for it (:mod:`bevbench.record.traffic`: Traffic Manager vehicles and AI
+   pedestrians, density x km of the server map's driving lanes / sidewalks, seeded by ``generate.seed``), then
+   the config's camera rig;
 4. per route, frames at ``s_k`` along the dense route (:func:`frame_positions`), either **teleport**
    (``set_transform``, ``settle_ticks`` ticks, one capture tick; the pose written is the route pose with z,
    pitch and roll of the server's road there, :meth:`Server.road_pose`) or
    **drive** (pure-pursuit steering + PID speed on ``VehicleControl``, perturbed by the study's expert noisers
    unless ``record.noise`` is off, :mod:`bevbench.record.noise`; a frame is captured on the first
    tick at which the ego's projection on the route passes ``s_k``; the pose written is the ego's own);
-5. per frame :func:`bevbench.data.format.write_frame`, then the route's progress file
+5. per frame :func:`bevbench.data.format.write_frame` (with ``vehicle`` / ``pedestrian`` in ``bev.channels``,
+   the BEV [3+D,h,w] gets the footprints of the server's actors after the capture tick,
+   :mod:`bevbench.record.actors`), then the route's progress file
    ``<out>/.record/<town>/route_<id>.json`` (atomic); ``checksums.csv`` (from the bytes written; frames of an
    earlier, interrupted process hashed from their files) and ``index.csv`` last when the route is complete.
 
@@ -406,7 +411,7 @@ def record_route(
         raise BevbenchError(f"unknown recording mode {mode!r}; valid: {', '.join(MODES)}", field="record.mode")
 
     for k in range(done):  # frames an earlier (interrupted) process wrote: hashed from their files
-        for rel in fmt.frame_relpaths(calibration, int(rows[k]["frame"])):
+        for rel in fmt.frame_relpaths(calibration, int(rows[k]["frame"]), bev_extra=bool(dynamic)):
             if rel not in sums:
                 sums[rel] = fmt.file_checksum(rdir / rel)
     fmt.write_index(rdir, pd.DataFrame(rows, columns=list(fmt.INDEX_COLUMNS)), checksums=sums)  # last: the route is complete
