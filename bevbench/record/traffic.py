@@ -237,7 +237,9 @@ class CarlaTraffic:
         speeds = walker_speeds(len(self.controllers), plan.seed, plan.walker_speed_mps)
         for controller, speed in zip(self.controllers, speeds):
             self.call("walker controller start", controller.start)
-            self.call("walker controller go_to_location", controller.go_to_location, self.world.get_random_location_from_navigation())
+            target = self.call("get_random_location_from_navigation", self.world.get_random_location_from_navigation)
+            if target is not None:  # none found this time: no target set
+                self.call("walker controller go_to_location", controller.go_to_location, target)
             self.call("walker controller set_max_speed", controller.set_max_speed, float(speed))
 
     def _destroy_ids(self, ids: list[int]) -> None:
