@@ -149,15 +149,19 @@ def _facade_quads(fp, nxt, z0, z1, f: Facade, rng) -> list[tuple[int, np.ndarray
     return out
 
 
+VEHICLE_SIDE_MIN_M = 0.5  # vehicle sides shorter than this get no detail
+VEHICLE_LONG_SIDE_M = 2.5  # vehicle sides longer than this get wheels, shorter ones lights
+
+
 def _vehicle_quads(fp, nxt, z0, z1) -> list[tuple[int, np.ndarray, tuple, float, int, float]]:
     """Windows on the upper body, wheels on the long sides, lights on the short sides."""
     out = []
     h = z1 - z0
     for i, (p0, p1) in enumerate(zip(fp, nxt)):
         length = float(np.linalg.norm(p1 - p0))
-        if length < 0.5:
+        if length < VEHICLE_SIDE_MIN_M:
             continue
-        long_side = length > 2.5
+        long_side = length > VEHICLE_LONG_SIDE_M
         a, b = (0.14, 0.86) if long_side else (0.1, 0.9)
         out.append((i, _wall_quad(p0, p1, a, b, z0 + 0.6 * h, z0 + 0.92 * h), (34, 40, 48), 0.45, 2, 0.0))
         if long_side:
@@ -167,6 +171,17 @@ def _vehicle_quads(fp, nxt, z0, z1) -> list[tuple[int, np.ndarray, tuple, float,
             for a, b in ((0.07, 0.24), (0.76, 0.93)):
                 out.append((i, _wall_quad(p0, p1, a, b, z0 + 0.38 * h, z0 + 0.5 * h), (205, 200, 186), 0.0, 1, 0.0))
     return out
+
+
+#: The flat arrays of a :class:`PrismTable` by what their rows are: one per prism, vertex, side face, facade
+#: quad (tables are joined or extended row block by row block, e.g. :mod:`bevbench.render.actors`).
+ROW_FIELDS: dict[str, tuple[str, ...]] = {
+    "prism": ("scene_index", "vehicle_mask", "centroids", "radii", "nvert", "vstart", "mode", "nside", "z0", "z1",
+              "wall", "roof", "fcount", "fstart", "qcount", "qstart"),
+    "vert": ("verts",),
+    "face": ("face_lv", "face_normal"),
+    "quad": ("quads", "quad_face", "quad_colour", "quad_sky", "quad_group", "quad_feature"),
+}
 
 
 class PrismTable:

@@ -12,6 +12,8 @@ real CARLA maps alike. :class:`Renderer` composes the stages, one file each:
 * :mod:`~bevbench.render.ground` -- the per-camera ground LUT; the ground sampled, lit and hazed;
 * :mod:`~bevbench.render.sky` -- the sky of all cameras, and the haze colour;
 * :mod:`~bevbench.render.objects` -- culling, near clipping, lighting and drawing of the prisms;
+* :mod:`~bevbench.render.actors` -- moving vehicles and pedestrians (an ``ActorFrame``) as prisms joined with
+  the static ones, so that they occlude and are occluded by the scene like parked cars;
 * :mod:`~bevbench.render.post` -- exposure and lens vignette.
 
 How a frame is drawn (per camera)
@@ -30,7 +32,9 @@ How a frame is drawn (per camera)
    vehicles) near the ego are culled per camera and projected with the same E in one matrix product; back
    faces, lighting, haze and colours are computed for all faces and facade quads at once; faces through the
    near plane are clipped; then far to near (painter's algorithm) each face is one anti-aliased sub-pixel
-   ``cv2.fillConvexPoly`` and each run of same-coloured facade quads one ``cv2.fillPoly``.
+   ``cv2.fillConvexPoly`` and each run of same-coloured facade quads one ``cv2.fillPoly``. Moving actors
+   (``render(..., actors=)``) near the ego are built as prisms once per frame for all cameras
+   (``actors.py``) and drawn in the same far-to-near pass.
 5. **Exposure** and a mild lens vignette (``post.py``): ``cv2.multiply`` with a fixed per-pixel gain.
 
 Parked vehicles (``kind == "vehicle"``) are moved to the curb when the renderer is built (:func:`park_at_curb`);
@@ -53,6 +57,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bevbench.render.actors import ActorScene
 from bevbench.render.conditions import Conditions, Light, conditions_for
 from bevbench.render.ground import CameraLUT
 from bevbench.render.materials import cached_ground_pyramid, get_style, stable_seed
@@ -62,6 +67,7 @@ from bevbench.render.post import finish, vignette_gain
 from bevbench.render.prisms import PrismTable
 from bevbench.render.rig import Camera
 from bevbench.render.sky import Sky, horizon_colour, sky_size
+from bevbench.towns.actors import ActorFrame
 from bevbench.towns.town import Town
 
 cv2.setNumThreads(1)
@@ -74,9 +80,10 @@ HAZE_CACHE = 8  # (fog, haze colour) entries of per-camera haze weights kept (se
 class Renderer:
     """Renders the rig's images of one town. Build once per town (the ground texture takes a second or two).
 
-    ``render(pose, cond, hidden)`` -> ``{camera name: RGB uint8 [H,W,3]}`` for an ego pose dict with ``x``,
-    ``y`` (metres) and ``yaw`` (degrees); the ego origin is on the ground. ``parked_vehicles`` toggles the
-    scene objects of kind ``"vehicle"``; with ``curb_parking`` they are first moved sideways to the curb
+    ``render(pose, cond, hidden, actors)`` -> ``{camera name: RGB uint8 [H,W,3]}`` for an ego pose dict with
+    ``x``, ``y`` (metres) and ``yaw`` (degrees); the ego origin is on the ground; ``actors`` (an
+    :class:`~bevbench.towns.actors.ActorFrame`) are the moving vehicles and pedestrians at that instant.
+    ``parked_vehicles`` toggles the scene objects of kind ``"vehicle"``; with ``curb_parking`` they are first moved sideways to the curb
     (:func:`park_at_curb`), and :meth:`route_hidden` says which of them block a route (the generator hides
     those for that route's frames). ``texture_cache`` is a folder for the ground texture (see
     :func:`bevbench.render.materials.cached_ground_pyramid`; None: no cache). ``timing`` accumulates seconds
@@ -114,6 +121,7 @@ class Renderer:
         #: the scene as drawn: parked vehicles moved to the curb (``Town.scene`` itself is left alone)
         self.scene = park_at_curb(town.scene, raster) if curb_parking else list(town.scene)
         self.objects = PrismTable(self.scene, self.style)
+        self.actor_scene = ActorScene(self.objects, self.style)  # moving actors joined with the static prisms per frame
         self.parked_vehicles = bool(parked_vehicles)
         self._haze_cache: dict[tuple, list[dict[str, np.ndarray]]] = {}
         self.timing: dict[str, float] = {"ground": 0.0, "sky_haze": 0.0, "objects": 0.0, "post": 0.0}
@@ -138,10 +146,13 @@ class Renderer:
         return hit
 
     # ------------------------------------------------------------------------------------------ frame
-    def render(self, pose: dict[str, float], cond: Conditions | None = None, hidden: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    def render(self, pose: dict[str, float], cond: Conditions | None = None, hidden: np.ndarray | None = None,
+               actors: ActorFrame | None = None) -> dict[str, np.ndarray]:
         """Images ``{camera: RGB uint8 [H,W,3]}`` of the ego at ``pose`` (``x``, ``y`` metres, ``yaw`` degrees).
 
-        ``hidden``: optional bool [len(self.scene)] of scene objects not to draw (see :meth:`route_hidden`)."""
+        ``hidden``: optional bool [len(self.scene)] of scene objects not to draw (see :meth:`route_hidden`).
+        ``actors``: the moving vehicles and pedestrians at this instant (None or empty: none), drawn with
+        the same occlusion as the scene objects (:mod:`bevbench.render.actors`)."""
         cond = cond or Conditions()
         ex, ey, yaw = float(pose["x"]), float(pose["y"]), float(pose["yaw"])
         cy, sy = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
@@ -152,6 +163,9 @@ class Renderer:
         tm = self.timing
         t0 = time.process_time()
         near_ids = self.objects.near(ex, ey, self.object_distance, vehicles=self.parked_vehicles, hidden=hidden)
+        table = self.objects
+        if actors is not None and len(actors):  # static near prisms + this frame's actor prisms, one table
+            table, near_ids = self.actor_scene.join(actors, near_ids, ex, ey, self.object_distance)
         # world -> ego (the ego origin is on the ground, so object z is height above the ground)
         W2E = np.array([[cy, sy, 0.0, -(cy * ex + sy * ey)], [-sy, cy, 0.0, sy * ex - cy * ey], [0, 0, 1, 0], [0, 0, 0, 1]])
         t1 = time.process_time()
@@ -172,7 +186,7 @@ class Renderer:
             img = lut.compose(lut.shade(lo, hi, hw, light.top, cond.wetness, sky_u8), sky)  # [H,W,3]
             t2 = time.process_time()
             tm["sky_haze"] += t2 - t1
-            draw_objects(img, lut, self.objects, near_ids, W2E, light, haze_col, object_distance=self.object_distance,
+            draw_objects(img, lut, table, near_ids, W2E, light, haze_col, object_distance=self.object_distance,
                          sky_horizon=self.style.sky_horizon)
             t3 = time.process_time()
             tm["objects"] += t3 - t2
