@@ -87,6 +87,22 @@ def main(argv=None) -> int:
         for n in [0, *counts]:
             ms[n].append(run(n))
     best = {n: float(np.median(v)) for n, v in ms.items()}
+    # how many of the N actors at least one camera has in its view (centre at half height, in front, in the image)
+    from bevbench.geometry import world_to_ego_xy
+
+    in_view = {}
+    for n in counts:
+        seen = []
+        for k, i in enumerate(idx):
+            f = frames[n][k]
+            ego = world_to_ego_xy(f.xy, float(route.xy[i, 0]), float(route.xy[i, 1]), float(route.yaw[i]))
+            pts = np.c_[ego, 0.5 * f.height]  # [N,3]
+            vis = np.zeros(n, bool)
+            for cam in renderer.rig:
+                uv, depth = cam.project(pts)
+                vis |= (depth > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            seen.append(int(vis.sum()))
+        in_view[str(n)] = round(float(np.mean(seen)), 1)
     # actors a density of per_km would put within the object distance: road length near each pose
     lanes = town.lanes
     drive = np.asarray(lanes.lane_type).astype(str) == "Driving"
@@ -102,6 +118,7 @@ def main(argv=None) -> int:
         "cpu_ms_per_frame": {str(n): round(v, 2) for n, v in best.items()},
         "extra_cpu_ms_per_frame": {str(n): round(best[n] - best[0], 2) for n in counts},
         "extra_cpu_ms_per_actor": {str(n): round((best[n] - best[0]) / n, 3) for n in counts},
+        "actors_in_a_camera_view_mean": in_view,
         "road_km_within_object_distance": round(float(np.mean(near_km)), 3),
         "actors_near_at_per_km": round(expected, 1), "per_km": args.per_km,
         "note": "median of 3 interleaved repeats; process_time of Renderer.render (ground, sky, objects, post) only",

@@ -34,8 +34,8 @@ def renderer(rig):
 def actors(*rows) -> ActorFrame:
     """rows of (kind, x, y, yaw, length, width, height, colour, speed, phase)."""
     cols = list(zip(*rows)) if rows else [[]] * 10
-    return ActorFrame(ids=np.arange(len(rows), dtype=np.int32), kind=np.array(cols[0], np.int8), xy=np.array([cols[1], cols[2]], float).T.reshape(-1, 2),
-                      yaw=np.array(cols[3], float), length=np.array(cols[4], float), width=np.array(cols[5], float),
+    return ActorFrame(ids=np.arange(len(rows), dtype=np.int32), kind=np.array(cols[0], np.int8),
+                      xy=np.array([cols[1], cols[2]], float).T.reshape(-1, 2), yaw=np.array(cols[3], float), length=np.array(cols[4], float), width=np.array(cols[5], float),
                       height=np.array(cols[6], float), color=np.array(cols[7], np.uint8).reshape(-1, 3), speed=np.array(cols[8], float),
                       phase=np.array(cols[9], float))
 
@@ -236,7 +236,8 @@ def test_pedestrian_figure_stands_on_the_ground_at_its_height(renderer):
         c, (cs, sn) = a.xy[i], (math.cos(math.radians(a.yaw[i])), math.sin(math.radians(a.yaw[i])))
         local = (v[i, ..., :2] - c) @ np.array([[cs, -sn], [sn, cs]])  # [k,8,2] (forward, right) metres
         torso = np.abs(local[2, 4:]).max(0)  # half depth, half width of the torso's top ring
-        hidden = [(j, ring) for j in range(k) for ring in (0, 1) if (ring and ap.z1.reshape(2, k)[i, j] == np.inf) or (not ring and ap.z0.reshape(2, k)[i, j] == -np.inf)]
+        z0, z1 = ap.z0.reshape(2, k)[i], ap.z1.reshape(2, k)[i]
+        hidden = [(j, 1) for j in range(k) if z1[j] == np.inf] + [(j, 0) for j in range(k) if z0[j] == -np.inf]
         assert len(hidden) == 3
         for j, ring in hidden:
             assert (np.abs(local[j, 4 * ring : 4 * ring + 4]) <= torso + 1e-9).all()
@@ -259,3 +260,13 @@ def test_joined_table_keeps_the_static_rows_and_grows(renderer):
     assert t2 is t and len(ids2) == len(near) + 2 * len(PED_PARTS)
     assert scene.join(big, near, 5000.0, 0.0, 90.0)[0] is table  # none near: the static table itself
     assert isinstance(t, PrismTable)
+
+
+def test_degenerate_and_unknown_actors_do_not_break_a_frame(renderer):
+    pose = dict(x=70.0, y=2.0, yaw=0.0)
+    base = renderer.render(pose, COND)
+    odd = actors(car(80.0, 2.0, length=0.0, width=0.0), car(85.0, 2.0, length=float("nan")), (7, 78.0, 2.0, 0.0, 1.0, 1.0, 1.0, (9, 9, 9), 0.0, 0.0),
+                 (VEHICLE, float("nan"), 2.0, 0.0, 4.5, 1.8, 1.5, (9, 9, 9), 0.0, 0.0))
+    img = renderer.render(pose, COND, actors=odd)
+    assert all(np.array_equal(img[k], base[k]) for k in img)  # none of them is drawn
+    assert not renderer.actor_scene.near(odd, 70.0, 2.0, 90.0).any()

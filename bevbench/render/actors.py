@@ -164,6 +164,8 @@ class VehicleTemplates:
                              color=np.zeros((1, 3), np.uint8), speed=np.zeros(1), phase=np.zeros(1))
             fp = one.corners()[0]  # [4,2] FL, FR, RR, RL
             p = make_prism(SceneObject("vehicle", fp, 0.0, 1.0, "paint", (128, 128, 128)), 0, self.style)
+            if p is None:  # a degenerate box (callers pass valid ones: see ActorScene.near): no detail, not cached
+                return (np.zeros(0, np.int64), *(np.zeros(0),) * 4, np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
             side = np.asarray(p.quad_side, np.int64)  # [T]
             p0, e = fp[side], fp[(side + 1) % 4] - fp[side]  # [T,2]
             e2 = np.maximum(np.sum(e * e, -1), 1e-12)
@@ -254,7 +256,8 @@ class ActorScene:
 
     ``join(actors, near_ids, x, y, distance)`` -> (table, ids): the table to draw and the prism ids in it,
     ``near_ids`` (static prisms near the ego) followed by the actors within ``distance`` metres of world
-    (x, y). The returned table is rewritten by the next ``join``; its static rows equal the static table's."""
+    (x, y). The returned table is rewritten by the next ``join``; its static rows equal the static table's
+    (it is for drawing only: its ``near`` would see the spare rows)."""
 
     MIN_ROOM = {"prism": 64, "vert": 512, "face": 256, "quad": 512}
 
@@ -288,9 +291,14 @@ class ActorScene:
         self.table, self.room = t, room
 
     def near(self, actors: ActorFrame, x: float, y: float, distance: float) -> np.ndarray:
-        """Actors [N] bool whose box comes within ``distance`` metres of world (x, y) (a circle test)."""
-        reach = 0.5 * np.hypot(actors.length, actors.width) + 0.5  # +0.5 m: swung limbs
-        return np.hypot(actors.xy[:, 0] - x, actors.xy[:, 1] - y) - reach < distance
+        """Actors [N] bool to draw: a vehicle or pedestrian, finite numbers, positive size, within ``distance``
+        metres of world (x, y) (a circle test on the box)."""
+        size = np.stack([actors.length, actors.width, actors.height], -1).astype(np.float64)  # [N,3]
+        ok = np.isin(actors.kind, (VEHICLE, PEDESTRIAN)) & np.isfinite(size).all(1) & (size > 0).all(1)
+        ok &= np.isfinite(actors.yaw) & np.isfinite(actors.phase) & np.isfinite(actors.speed)
+        reach = 0.5 * np.hypot(size[:, 0], size[:, 1]) + 0.5  # +0.5 m: swung limbs
+        with np.errstate(invalid="ignore"):
+            return ok & (np.hypot(actors.xy[:, 0] - x, actors.xy[:, 1] - y) - reach < distance)
 
     def join(self, actors: ActorFrame, near_ids: np.ndarray, x: float, y: float, distance: float) -> tuple[PrismTable, np.ndarray]:
         sel = self.near(actors, x, y, distance)
