@@ -5,7 +5,7 @@ noisers, a lateral ``Spike`` steering noiser and a longitudinal ``Throttle`` noi
 (:data:`~bevbench.towns.driver.STUDY_STEER`, :data:`~bevbench.towns.driver.STUDY_THROTTLE`). :class:`DriveNoise`
 puts the same two noisers, seeded the same way (:func:`bevbench.data.frames.drive_seed` of
 ``generate.seed``, town and route id, through :func:`bevbench.towns.driver.study_noisers`), on the commands of
-the recorder's :class:`~bevbench.record.recorder.RouteFollower`: stepped once per server tick
+the recorder's :class:`~bevbench.record.follower.RouteFollower`: stepped once per server tick
 (``record.fixed_delta_s``), the steering offset is added to the steer and the throttle offset to the
 longitudinal command (positive: more throttle, negative: brake) before both are clipped, as ``drive_route``
 does. At ``fixed_delta_s = 0.05`` (the default) the offsets are step for step those of the generator's
