@@ -260,6 +260,9 @@ def test_joined_table_keeps_the_static_rows_and_grows(renderer):
     assert t2 is t and len(ids2) == len(near) + 2 * len(PED_PARTS)
     assert scene.join(big, near, 5000.0, 0.0, 90.0)[0] is table  # none near: the static table itself
     assert isinstance(t, PrismTable)
+    empty = ActorScene(PrismTable([], renderer.style), renderer.style)  # a town without scene objects
+    t3, ids3 = empty.join(big.select(np.arange(3)), np.zeros(0, np.int64), 50.0, 0.0, 90.0)
+    assert ids3.tolist() == list(range(3 * len(PED_PARTS))) and t3.verts.shape[1] == 3
 
 
 def test_degenerate_and_unknown_actors_do_not_break_a_frame(renderer):

@@ -20,7 +20,11 @@ are never rewritten, so a frame without actors draws exactly what it did before.
   its top stays at the hip or shoulder (a sheared prism), by up to 0.14 x height at the foot for a walker at
   ``speed`` >= :data:`WALK_SPEED` (less when slower, not at all when standing). Torso and arms wear the
   actor's ``color``; trousers and skin are picked from small palettes by that colour (:data:`TROUSERS`,
-  :data:`SKIN`), so one actor keeps its look over a route.
+  :data:`SKIN`), so one actor keeps its look over a route. The record's ``length`` / ``width`` of a
+  pedestrian (its BEV footprint) only bound the culling circle here.
+
+Cost (``benchmarks/render_actors.py``): the prisms of 30 actors are built in about 1 ms per frame; drawing
+costs about 0.1 ms per vehicle and 0.15 ms per pedestrian near the ego per frame of four 256 x 144 cameras.
 
 Limits (the painter's algorithm of :mod:`bevbench.render.objects`): objects are ordered by the distance of
 their footprint centres, so an actor right beside a very large footprint can be ordered wrongly in rare
