@@ -35,6 +35,48 @@ def drive_seed(seed: int, town: str, route_id: int) -> list[int]:
     return [zlib.crc32(f"driver:{town}".encode()), int(seed) & 0xFFFFFFFF, int(route_id)]
 
 
+def traffic_seed(seed: int, town: str, route_id: int) -> list[int]:
+    """Seed sequence of a route's traffic (like :func:`drive_seed`, its own stream)."""
+    return [zlib.crc32(f"traffic:{town}".encode()), int(seed) & 0xFFFFFFFF, int(route_id)]
+
+
+def dynamic_channels(cfg) -> list[str]:
+    """The optional BEV channels after road, lane, route (``bev.channels[3:]``, e.g. vehicle, pedestrian)."""
+    return list(cfg.bev.channels[3:])
+
+
+def traffic_on(cfg) -> bool:
+    return float(cfg.generate.vehicles_per_km) > 0 or float(cfg.generate.pedestrians_per_km) > 0
+
+
+def traffic_meta(cfg) -> dict[str, Any] | None:
+    """The manifest's ``traffic`` entry (densities, tick, the dynamic channels); None for the study's empty
+    towns with three channels (so their manifests stay as they were)."""
+    if not traffic_on(cfg) and not dynamic_channels(cfg):
+        return None
+    return {"vehicles_per_km": float(cfg.generate.vehicles_per_km), "pedestrians_per_km": float(cfg.generate.pedestrians_per_km),
+            "tick_s": float(cfg.generate.tick_s), "channels": dynamic_channels(cfg), "simulated": traffic_on(cfg)}
+
+
+def ego_track(cfg, route, drive=None) -> np.ndarray:
+    """The ego's (t, x, y, yaw) rows [T,4] the traffic yields to: the driven ticks, or on rails the route at
+    ``drive.speed_mps``."""
+    if drive is not None:
+        return np.stack([drive.col("t"), drive.col("x"), drive.col("y"), drive.col("yaw")], -1)
+    t = np.asarray(route.s, np.float64) / max(float(cfg.drive.speed_mps), 1e-6)
+    return np.stack([t, route.xy[:, 0], route.xy[:, 1], np.degrees(np.unwrap(np.radians(route.yaw)))], -1)
+
+
+def route_traffic(cfg, town, route, states: dict[str, np.ndarray], drive=None, graph=None, stats: dict | None = None):
+    """The moving actors at every frame of a route (:func:`bevbench.towns.traffic.simulate_traffic` at the frames'
+    driving times ``states["t_s"]``), seeded by :func:`traffic_seed`; list of ActorFrame [n]."""
+    from bevbench.towns.traffic import TrafficParams, simulate_traffic
+
+    params = TrafficParams.from_config(cfg.generate)
+    return simulate_traffic(town, ego_track(cfg, route, drive), params, traffic_seed(cfg.generate.seed, route.town, route.route_id),
+                            states["t_s"], route_xy=route.xy, graph=graph, stats=stats)
+
+
 def drive_for(cfg, route):
     """The driven route of ``generate.driver=study`` (None for ``rails``)."""
     driver = cfg.generate.driver

@@ -8,6 +8,12 @@
   ``s_k = (k + 0.5) * L / n`` metres. The paper preset gives exactly 19,287 / 2,000 / 25,376 frames.
   A split spec may name every route of a town (``Town02:all``); ``--routes`` may be given several times (the
   leaderboard keeps Town01 in ``routes_training.xml`` and Town02 in ``routes_testing.xml``).
+* **Traffic** — with ``generate.vehicles_per_km`` or ``generate.pedestrians_per_km`` > 0 each route's worker
+  simulates its moving actors once (:func:`bevbench.data.frames.route_traffic`, seeded per (seed, town, route);
+  a route is then one worker task) and each frame gets its :class:`~bevbench.towns.actors.ActorFrame`: drawn by
+  the renderer and, for ``bev.channels`` after road, lane, route (``vehicle``, ``pedestrian``), rasterised into
+  the BEV targets (stored in ``bev_extra``). Parked cars stay; the ones moving traffic cannot pass are hidden on
+  that route too. The manifest records ``traffic`` (densities, tick, dynamic channels) and ``bev_channels``.
 * **Determinism** — a frame depends only on (seed, town, route, frame): its driven pose, its lighting and
   weather drifting along the route (:func:`bevbench.render.renderer.conditions_for` at the frame's driving
   time) and the deterministic encoders. ``--workers`` only changes who renders it, so the output is
@@ -33,7 +39,8 @@ from typing import Any
 import numpy as np
 
 from bevbench.config import Config, parse_route_list, route_list_towns
-from bevbench.data.frames import drive_for, frame_positions, frame_states, index_frame, split_drive_stats
+from bevbench.data.frames import (drive_for, dynamic_channels, frame_positions, frame_states, index_frame, route_traffic, split_drive_stats,
+                                  traffic_meta, traffic_on)
 from bevbench.errors import BevbenchError
 
 SPLITS = ("train", "val", "test")
@@ -131,6 +138,8 @@ class World:
     drives: dict[tuple[str, int], Any] = field(default_factory=dict)
     #: per (town, route): the frame states of the plan (bevbench.data.frames.frame_states), set before rendering
     states: dict[tuple[str, int], dict[str, np.ndarray]] = field(default_factory=dict)
+    #: per (town, route): the traffic's lane graph (corridor, lanes shifted past the parked cars kept); traffic on only
+    traffic_graphs: dict[tuple[str, int], Any] = field(default_factory=dict)
 
 
 def routes_file_list(routes_file) -> list[Path]:
@@ -188,6 +197,8 @@ def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file=
         for (tname, rid), route in world.routes.items():
             if tname == name:  # decided once per route: no parked car within ROUTE_CLEARANCE_M of its dense path
                 world.hidden[(tname, rid)] = renderer.route_hidden(route.xy)
+                if float(cfg.generate.vehicles_per_km) > 0:
+                    _plan_traffic(world, renderer, town, (tname, rid), route)
         world.targets[name] = BevTargets(town, grid, bev)
         if log:
             n_hidden = sum(int(m.sum()) for (tn, _), m in world.hidden.items() if tn == name)
@@ -197,15 +208,42 @@ def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file=
     return world
 
 
+def _plan_traffic(world: World, renderer, town, key: tuple[str, int], route) -> None:
+    """The route's traffic lane graph; the parked vehicles moving traffic cannot pass are hidden on that route
+    too (the others stay: the lanes are shifted past them, :func:`bevbench.towns.lane_graph.parked_offsets`)."""
+    from bevbench.towns.traffic import TrafficParams, traffic_graph
+
+    hidden = world.hidden[key]
+    idx = [i for i, o in enumerate(renderer.scene) if o.kind == "vehicle" and not hidden[i]] if renderer.parked_vehicles else []
+    parked = [np.asarray(renderer.scene[i].footprint, np.float64).reshape(-1, 2) for i in idx]
+    graph, hide = traffic_graph(town, route.xy, TrafficParams.from_config(world.cfg.generate), parked)
+    if len(idx):
+        hidden = hidden.copy()
+        hidden[np.asarray(idx)[hide]] = True
+        world.hidden[key] = hidden
+    world.traffic_graphs[key] = graph
+
+
 # ----------------------------------------------------------------------------------------------- frames
 _WORLD: World | None = None  # set in the parent before the worker pool forks
+_TRAFFIC: dict[tuple[str, int], list] = {}  # per worker process: the actors of the route it renders (simulated once)
 
 
-def frame_files(rdir: Path, cameras: list[str], frame: int) -> list[Path]:
-    """All files of one frame (images per camera, bev, trajectory)."""
+def route_actors(world: World, key: tuple[str, int]) -> list:
+    """The ActorFrame of every frame of route ``key`` (simulated on first use in this process; the last route only)."""
+    hit = _TRAFFIC.get(key)
+    if hit is None:
+        _TRAFFIC.clear()
+        hit = _TRAFFIC[key] = route_traffic(world.cfg, world.towns[key[0]], world.routes[key], world.states[key], world.drives.get(key),
+                                            world.traffic_graphs.get(key))
+    return hit
+
+
+def frame_files(rdir: Path, cameras: list[str], frame: int, bev_extra: bool = False) -> list[Path]:
+    """All files of one frame (images per camera, bev, trajectory; the extra BEV channels' PNG with ``bev_extra``)."""
     from bevbench.data import format as fmt
 
-    return [fmt.image_path(rdir, c, frame) for c in cameras] + [fmt.bev_path(rdir, frame), fmt.trajectory_path(rdir, frame)]
+    return [rdir / rel for rel in fmt.frame_relpaths(cameras, frame, bev_extra)]
 
 
 def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
@@ -214,6 +252,7 @@ def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
     worker's CPU seconds for the chunk."""
     from bevbench.data import format as fmt
     from bevbench.render.renderer import conditions_for
+    from bevbench.towns.footprints import actor_channels
 
     world = _WORLD
     assert world is not None, "generator world not initialised"
@@ -230,6 +269,11 @@ def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
     nbytes = 0
     sums: dict[str, tuple[int, str]] = {}
     cpu0 = time.process_time()
+    dyn = dynamic_channels(cfg)
+    actors = None
+    if traffic_on(cfg):
+        actors = route_actors(world, (town, rid))
+        t["traffic"] = time.process_time() - cpu0
     for frame in frames:
         t0 = time.process_time()
         s = float(st["s_m"][frame])
@@ -238,9 +282,15 @@ def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
         cond = conditions_for(cfg.generate.seed, town, rid, frame, vary=cfg.generate.weather, route_weather=route.weather,
                               t_s=float(st["t_s"][frame]), drift=cfg.generate.weather_drift)
         t1 = time.process_time()
-        images = renderer.render(pose, cond, hidden=hidden)
+        frame_actors = actors[frame] if actors is not None else None
+        if frame_actors is not None and len(frame_actors):
+            images = renderer.render(pose, cond, hidden=hidden, actors=frame_actors)
+        else:
+            images = renderer.render(pose, cond, hidden=hidden)
         t2 = time.process_time()
         bev = targets.targets(route, s, pose=xy_yaw)
+        if dyn:  # [3 + len(dyn), H, W]: the study's channels, then the moving actors' footprints
+            bev = np.concatenate([bev, actor_channels(frame_actors, pose, targets.grid, dyn)])
         traj = targets.trajectory(route, s, pose=xy_yaw)
         t3 = time.process_time()
         nbytes += fmt.write_frame(rdir, frame, images, bev, traj, jpeg_quality=cfg.generate.jpeg_quality, checksums=sums)
@@ -273,7 +323,14 @@ def manifest_meta(cfg: Config, plans: list[RoutePlan], rig_cal: dict[str, Any], 
         s = splits.setdefault(p.split, {"frames": 0, "routes": []})
         s["frames"] += p.frames
         s["routes"].append(p.to_dict())
-    return {
+    extra: dict[str, Any] = {}
+    if len(cfg.bev.channels) > 3:
+        from bevbench.data.format import bev_channels_meta
+
+        extra.update(bev_channels_meta(cfg.bev.channels))
+    if traffic_meta(cfg) is not None:
+        extra["traffic"] = traffic_meta(cfg)
+    return extra | {
         "source": SOURCE,
         "towns_source": "opendrive-files" if xodr_dir else "procedural",
         "routes_source": ", ".join(p.name for p in routes_file_list(routes_file)) or "embedded",
@@ -281,7 +338,7 @@ def manifest_meta(cfg: Config, plans: list[RoutePlan], rig_cal: dict[str, Any], 
         "cameras": list(rig_cal),
         "rig": rig_cal,
         "bev": {"height": cfg.bev.height, "width": cfg.bev.width, "resolution": cfg.bev.resolution, "ego_offset_px": cfg.bev.ego_offset_px,
-                "channels": ["road", "lane", "route"], "labels": cfg.bev.labels},
+                "channels": list(cfg.bev.channels), "labels": cfg.bev.labels},
         "driver": {"name": cfg.generate.driver, "tick_s": cfg.generate.tick_s,
                    "stats": split_drive_stats(plans, states) if states else {}},
         "image_format": {"type": "jpeg", "quality": int(cfg.generate.jpeg_quality)},
@@ -346,6 +403,7 @@ def generate_dataset(
     rig = build_rig(cfg.rig, source="config rig")
     rig_cal = rig_calibration(rig)
     cameras = [c.name for c in rig]
+    bev_extra = len(cfg.bev.channels) > 3
 
     world = build_world(cfg, xodr_dir=xodr_dir, routes_file=routes_file, texture_cache=texture_cache, log=log)
     plans = plan_dataset(cfg, world.routes)
@@ -375,12 +433,14 @@ def generate_dataset(
             continue
         _clean_temp(rdir)
         fmt.write_calibration(rdir, rig_cal)
-        missing = [k for k in range(p.frames) if not all(f.is_file() for f in frame_files(rdir, cameras, k))]
+        missing = [k for k in range(p.frames) if not all(f.is_file() for f in frame_files(rdir, cameras, k, bev_extra))]
         key = (p.town, p.route_id)
         pending[key] = 0
         todo_frames[key] = len(missing)
-        for i in range(0, len(missing), CHUNK_FRAMES):
-            chunk = missing[i : i + CHUNK_FRAMES]
+        # with traffic a route is one task: its worker simulates the route's traffic once for all its frames
+        step = max(len(missing), 1) if traffic_on(cfg) else CHUNK_FRAMES
+        for i in range(0, len(missing), step):
+            chunk = missing[i : i + step]
             tasks.append((str(out), p.town, p.route_id, chunk))
             pending[key] += 1
 
@@ -395,7 +455,7 @@ def generate_dataset(
         rdir = fmt.route_dir(out, *key)
         sums = route_sums.pop(key)
         for k in range(p.frames):  # frames a killed run wrote (kept, not rendered now): hashed from their files
-            for rel in fmt.frame_relpaths(cameras, k):
+            for rel in fmt.frame_relpaths(cameras, k, bev_extra):
                 if rel not in sums:
                     sums[rel] = fmt.file_checksum(rdir / rel)
         fmt.write_index(rdir, index_frame(world.routes[key], world.states[key]), checksums=sums)
