@@ -9,6 +9,12 @@ the parent, from ``time.process_time``) with the rate they allow on 2 free cores
 breakdown per stage, and the load average at the start and the end.
 
     python benchmarks/generate.py --preset paper --out reports/benchmarks/generate.json
+    python benchmarks/generate.py --preset paper --set generate.vehicles_per_km=20 generate.pedestrians_per_km=20 \
+        --out reports/benchmarks/generate_traffic.json
+
+``--set`` takes config overrides (as ``bevbench generate --set``). With traffic the report adds ``traffic``: the
+simulation's seconds per route (it runs once over a route's whole drive, whatever its frame count) and its cost
+per sample here and projected at the full preset's frames per route.
 """
 from __future__ import annotations
 
@@ -31,16 +37,24 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=540, help="frames to render (>= 500 for the issue's figure)")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--keep", default=None, help="keep the rendered dataset in this folder")
+    ap.add_argument("--set", nargs="+", action="append", default=[], metavar="KEY=VALUE",
+                    help="config overrides as for bevbench generate, e.g. --set generate.vehicles_per_km=20 generate.pedestrians_per_km=20")
     args = ap.parse_args(argv)
 
     from bevbench.config import parse_route_list, resolve
     from bevbench.data.format import atomic_write_json
     from bevbench.data.generate import generate_dataset
 
-    cfg0 = resolve(args.preset)
+    user = {}
+    for item in (kv for group in args.set for kv in group):
+        if "=" not in item:
+            ap.error(f"--set needs KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        user[k] = v
+    cfg0 = resolve(args.preset, user)
     n_routes = len(parse_route_list(cfg0.generate.train))
     cap = math.ceil(args.samples / n_routes)
-    overrides = {"generate.val": "", "generate.test": "", "generate.max_frames_per_route": cap}
+    overrides = user | {"generate.val": "", "generate.test": "", "generate.max_frames_per_route": cap}
     if args.workers:
         overrides["generate.workers"] = args.workers
     cfg = resolve(args.preset, overrides)
@@ -62,6 +76,7 @@ def main(argv=None) -> int:
     cpu_ms = 1000.0 * cpu_total / max(n, 1)
     report = {
         "preset": args.preset,
+        "overrides": user,
         "samples": n,
         "workers": workers,
         "cameras": [c.name for c in cfg.rig],
@@ -91,6 +106,21 @@ def main(argv=None) -> int:
                 "samples_per_s_if_cpu_bound_on_2_free_cores = 2000 / cpu_ms_per_sample. CPU times also grow somewhat "
                 "under load (shared caches and cores)",
     }
+    if "traffic" in res["timing"]:
+        # the traffic of a route is simulated once over its whole drive, whatever its frame count: here over
+        # `cap` frames, in the full preset over (its training frames / routes); project the per-sample cost there
+        sim_s_per_route = res["timing"]["traffic"] / max(len(res["plan"]), 1)
+        full_per_route = cfg0.generate.frames_train / max(n_routes, 1)
+        full_ms = 1000.0 * sim_s_per_route / full_per_route
+        here_ms = 1000.0 * res["timing"]["traffic"] / max(n, 1)
+        report["traffic"] = {
+            "simulation_s_per_route": round(sim_s_per_route, 3),
+            "frames_per_route_here": cap,
+            "frames_per_route_full_preset": round(full_per_route, 1),
+            "simulation_ms_per_sample_here": round(here_ms, 3),
+            "simulation_ms_per_sample_full_preset": round(full_ms, 3),
+            "samples_per_s_if_cpu_bound_on_2_free_cores_full_preset": round(2000.0 / max(cpu_ms - here_ms + full_ms, 1e-9), 1),
+        }
     atomic_write_json(args.out, report)
     print(json.dumps(report, indent=2))
     return 0
