@@ -113,3 +113,9 @@ def test_show_scenes_writes_the_figure(tmp_path):
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 4 * 100
     assert main(["show-scenes", "--town", "Nowhere", "--out", str(out)]) == 2
+
+
+def test_force_applies_without_the_seeded_variation_too():
+    c = conditions_for(0, "Town01", 0, 5, vary=False, force=SCENE_SHIFTS["night"])
+    assert c.sun_elevation == -30.0 and c.headlights == 1.0 and c.exposure == 1.0 and c.frame_seed != 0
+    assert conditions_for(0, "Town01", 0, 5, vary=False, force=[]) == conditions_for(0, "Town01", 0, 5, vary=False)

@@ -115,7 +115,7 @@ def conditions_for(
 ) -> Conditions:
     """Deterministic :class:`Conditions` for one frame from ``(seed, town, route, frame)`` and its driving time.
 
-    Without ``vary`` every frame gets the nominal :class:`Conditions`. With it, a route's base conditions come
+    Without ``vary`` every frame gets the nominal :class:`Conditions` (with ``force`` applied, if given). With it, a route's base conditions come
     from its CARLA ``<weather>`` block (``route_weather``: ``sun_azimuth_angle``, ``sun_altitude_angle``,
     ``cloudiness``, ``fog_density``, ``wetness``, ``precipitation_deposits`` on CARLA's scales) where given and
     are drawn from the seed otherwise; the brightness is drawn per route and the exposure jitters per frame.
@@ -126,7 +126,10 @@ def conditions_for(
     a bad assignment is a :class:`BevbenchError` naming ``generate.force_weather``.
     """
     if not vary:
-        return Conditions()
+        if not force:
+            return Conditions()
+        nominal = {k: v for k, v in Conditions().to_dict().items() if k in _WEATHER_FIELDS}
+        return Conditions(**forced_conditions(nominal, parse_force_weather(force)), frame_seed=_frame_seed(seed, town, route_id, frame))
     r = np.random.default_rng([stable_seed("route-weather", town), int(seed) & 0xFFFFFFFF, int(route_id)])
     cond = dict(
         sun_azimuth=float(r.uniform(0.0, 360.0)),
@@ -153,9 +156,17 @@ def conditions_for(
     exposure = float(f.uniform(0.94, 1.06))
     if force:
         cond = forced_conditions(cond, parse_force_weather(force))
-        cond["frame_seed"] = int(np.random.default_rng([stable_seed("frame-post", town), int(seed) & 0xFFFFFFFF, int(route_id),
-                                                        int(frame)]).integers(0, 2**31 - 1))
+        cond["frame_seed"] = _frame_seed(seed, town, route_id, frame)
     return Conditions(exposure=exposure, **cond)
+
+
+_WEATHER_FIELDS = ("sun_azimuth", "sun_elevation", "brightness", "cloudiness", "fog", "wetness")
+
+
+def _frame_seed(seed: int, town: str, route_id: int, frame: int) -> int:
+    """The seed of a forced frame's post-processing draws (rain streaks), from (seed, town, route, frame)."""
+    r = np.random.default_rng([stable_seed("frame-post", town), int(seed) & 0xFFFFFFFF, int(route_id), int(frame)])
+    return int(r.integers(0, 2**31 - 1))
 
 
 def parse_force_weather(assignments) -> dict[str, float]:
