@@ -133,6 +133,7 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 ESCORT_S = 25.0
+KEY_M = 100000.0  # edge id * KEY_M + arc length: one sortable key per lane place (edges are far shorter)
 
 
 class EgoLanes:
@@ -145,6 +146,8 @@ class EgoLanes:
         q = np.stack([ex, ey], -1)  # [Q,2]
         h = np.stack([np.cos(np.radians(eyaw)), np.sin(np.radians(eyaw))], -1)
         self.trace: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._keys: np.ndarray | None = None
+        self._times = np.zeros(0)
         lo, hi = q.min(0) - 2.0, q.max(0) + 2.0
         for e in range(len(lines)):
             pts = lines.points(e)
@@ -162,21 +165,28 @@ class EgoLanes:
                 self.trace[e] = (k[ok] * 0.5, tt[cand[ok]])
 
     def pass_time(self, edge: np.ndarray, s: np.ndarray, t: float) -> np.ndarray:
-        """[N] time the ego passes arc ``s`` of ``edge`` (after ``t``; nan where it does not)."""
+        """[N] time the ego passes arc ``s`` of ``edge`` (nan where it does not come within 3 m of that place;
+        an edge the ego drives twice answers for one of its passes)."""
+        if self._keys is None:
+            rows = [(e * KEY_M + ss, ts) for e, (ss, ts) in self.trace.items()]
+            k = np.concatenate([r[0] for r in rows]) if rows else np.zeros(0)
+            v = np.concatenate([r[1] for r in rows]) if rows else np.zeros(0)
+            o = np.argsort(k, kind="stable")
+            self._keys, self._times = k[o], v[o]
         out = np.full(len(edge), np.nan)
-        for e in np.unique(edge):
-            tr = self.trace.get(int(e))
-            if tr is None:
-                continue
-            m = edge == e
-            ss, ts = tr
-            later = ts > t - 30.0
-            if later.sum() < 2:
-                continue
-            ss, ts = ss[later], ts[later]
-            inside = (s[m] >= ss.min() - 3.0) & (s[m] <= ss.max() + 3.0)
-            o = np.sort(np.unique(ss, return_index=True)[1])
-            out[np.flatnonzero(m)[inside]] = np.interp(s[m][inside], ss[o], ts[o]) if np.all(np.diff(ss[o]) > 0) else ts[o][0]
+        if not len(self._keys):
+            return out
+        q = edge * KEY_M + np.asarray(s, np.float64)  # [N]
+        i = np.clip(np.searchsorted(self._keys, q), 1, len(self._keys) - 1)
+        k0, k1 = self._keys[i - 1], self._keys[i]
+        same = (np.floor(k0 / KEY_M) == edge) & (np.floor(k1 / KEY_M) == edge)
+        w = np.clip((q - k0) / np.maximum(k1 - k0, 1e-9), 0.0, 1.0)
+        inside = same & (q >= k0 - 3.0) & (q <= k1 + 3.0)
+        near0 = (np.floor(k0 / KEY_M) == edge) & (np.abs(q - k0) < 3.0)  # just past the ego's last sample on the edge
+        near1 = (np.floor(k1 / KEY_M) == edge) & (np.abs(q - k1) < 3.0)
+        out = np.where(inside, self._times[i - 1] * (1 - w) + self._times[i] * w, out)
+        out = np.where(~inside & near0, self._times[i - 1], out)
+        out = np.where(~inside & ~near0 & near1, self._times[i], out)
         return out
 
 
@@ -209,6 +219,7 @@ class Vehicles:
         self.removed_near_ego = 0
         self._poses = None
         self._escort = None
+        self._escort_rows = np.zeros(0)
         self.st = {k: np.zeros(0, np.float64) for k in self.FIELDS}
         self.color = np.zeros((0, 3), np.uint8)
         self.ego_lanes = EgoLanes(self.lines, ego)
@@ -396,8 +407,12 @@ class Vehicles:
         key = int(round(t / (5 * self.p.tick_s)))  # refreshed every 5 ticks (ids kept: rows move on spawns / drops)
         if self._escort is None or self._escort[0] != key:
             tp = self.ego_lanes.pass_time(self.st["edge"].astype(np.int64), self.st["s"], t)
-            self._escort = (key, self.st["id"][(tp > t) & (tp < t + ESCORT_S)])
-        return np.isin(self.st["id"], self._escort[1]) if n else np.zeros(0, bool)
+            self._escort = (key, self.st["id"][(tp > t) & (tp < t + ESCORT_S)], None)
+        key_, ids, mask = self._escort
+        if mask is None or len(mask) != n or not np.array_equal(self._escort_rows, self.st["id"]):
+            mask = np.isin(self.st["id"], ids) if n else np.zeros(0, bool)
+            self._escort, self._escort_rows = (key_, ids, mask), self.st["id"].copy()
+        return mask
 
     def _grant(self, req, t, edge, s, ln, nxt, nxt2, prev, first_s, first_v, escort, into) -> None:
         st, g, p = self.st, self.g, self.p
@@ -443,7 +458,8 @@ class Vehicles:
         # last resort: nothing may touch the ego (it does not brake for traffic)
         xy, yaw = self.poses()
         ex, ey, _ = self.ego.pose(t)
-        close = np.flatnonzero(np.hypot(xy[:, 0] - ex, xy[:, 1] - ey) < 9.0)
+        reach = np.hypot(st["length"], st["width"]) / 2 + math.hypot(EGO_LENGTH, EGO_WIDTH) / 2 + 0.5  # [N] metres
+        close = np.flatnonzero(np.hypot(xy[:, 0] - ex, xy[:, 1] - ey) < reach)
         if len(close):
             ego_q = np.broadcast_to(self.ego.corners(t, pad=0.3), (len(close), 4, 2))
             box = box_corners(xy[close], yaw[close], st["length"][close], st["width"][close])

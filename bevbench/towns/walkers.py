@@ -275,7 +275,7 @@ class Walkers:
 
         st = self.st
         ex, ey, _ = self.ego.pose(t)
-        close = np.flatnonzero(np.hypot(st["px"] - ex, st["py"] - ey) < 6.0)
+        close = np.flatnonzero(np.hypot(st["px"] - ex, st["py"] - ey) < 3.6)  # ego half diagonal + walker + pad
         if not len(close):
             return
         sz = np.full(len(close), self.p.walker_size_m)
