@@ -86,3 +86,10 @@ def test_traffic_kill_and_resume_equals_uninterrupted_run(reference, tmp_path, c
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-800:]
     assert checksums(out) == checksums(ref)
+
+
+
+def test_no_traffic_cache_outlives_a_run(reference):
+    from bevbench.data import generate
+
+    assert generate._TRAFFIC == {}  # a later run in this process (other seed, same route) simulates afresh

@@ -461,6 +461,7 @@ def generate_dataset(
         fmt.write_index(rdir, index_frame(world.routes[key], world.states[key]), checksums=sums)
 
     _WORLD = world
+    _TRAFFIC.clear()  # a cache of an earlier run in this process (other settings) must not leak into this one
     try:
         with _progress(console, progress) as bar:
             bars = {}
@@ -489,6 +490,7 @@ def generate_dataset(
         parent_cpu = time.process_time() - cpu_parent
     finally:
         _WORLD = None
+        _TRAFFIC.clear()
     summary = dataset_summary(out, plans)
     return {"plan": [p.to_dict() | {"split": p.split} for p in plans], "summary": summary, "seconds": time.perf_counter() - t_start,
             "render_seconds": render_seconds, "rendered_frames": rendered, "timing": timing, "cpu_seconds": cpu_seconds,
