@@ -156,6 +156,9 @@ def test_moving_vehicles_pass_kept_parked_cars_without_touching():
     frames = simulate_traffic(town, drive, TrafficParams(vehicles_per_km=30.0), [3], times, parked=parked, route_xy=route.xy)
     rects = [cv2.minAreaRect(fp.astype(np.float32)) for fp in kept]
     centres = np.array([r[0] for r in rects])
+    for a, b in zip(frames[:-1], frames[1:]):  # the shifted lanes keep the steps bounded (no jump at a lane's end)
+        _, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+        assert np.hypot(*(b.xy[ib] - a.xy[ia]).T).max() <= PARAMS.speed_mps[1] * 0.1 * 1.02 + 1e-3
     for f in frames[::2]:
         for i in range(len(f)):
             near = np.flatnonzero(np.hypot(*(centres - f.xy[i]).T) < 7.0)

@@ -124,10 +124,22 @@ def driving_graph(town) -> DrivingGraph:
         if (e.u, e.v) not in seen:
             seen.add((e.u, e.v))
             edges.append(e)
-    lines = Polylines.build([e.xy for e in edges])
     E = len(edges)
     u = np.array([e.u for e in edges])
     v = np.array([e.v for e in edges])
+    # one point per node: the ends of the segments meeting there (merged within NODE_MERGE_M) moved onto their
+    # mean, so a car passing from a lane to its successor does not jump
+    ends: dict[int, list[np.ndarray]] = {}
+    for e in edges:
+        ends.setdefault(e.u, []).append(e.xy[0])
+        ends.setdefault(e.v, []).append(e.xy[-1])
+    node = {n: np.mean(p, axis=0) for n, p in ends.items()}
+    pts = []
+    for e in edges:
+        q = np.array(e.xy, np.float64)
+        q[0], q[-1] = node[e.u], node[e.v]
+        pts.append(q)
+    lines = Polylines.build(pts)
     width = np.array([float(np.median(e.width)) for e in edges])
     # a connector: most of its samples inside a junction (road edges may touch a junction at one end sample)
     connector = np.array([float(np.mean(e.junction)) > 0.5 for e in edges])
@@ -258,7 +270,8 @@ def parked_offsets(graph: DrivingGraph, footprints: list[np.ndarray], *, half_wi
     """How moving traffic passes parked vehicles: per driving edge a sideways shift [count[e]] (metres to the
     left) so that a vehicle of half width ``half_width_m`` clears every kept parked vehicle by ``clearance_m``
     (full shift beside the car, ramped over ``ramp_m`` before and after), and a bool [K] of parked vehicles to
-    hide instead: those standing so far into a lane that the shift would exceed ``max_shift_m``, and the later of
+    hide instead: those standing so far into a lane that the shift would exceed ``max_shift_m``, those too near a
+    lane's end for the ramps (the next lane is not shifted), and the later of
     two within ``opposite_m`` of each other on opposite sides of a road (both lanes would shift towards the
     centre line). ``footprints``: the parked vehicles' corners, [4,2] world metres each."""
     lines = graph.lines
@@ -287,7 +300,11 @@ def parked_offsets(graph: DrivingGraph, footprints: list[np.ndarray], *, half_wi
                 hide[k] = True
                 break
             a = np.abs(np.arange(len(q)) - i) * STEP_M  # [S] metres along the lane from beside the car
-            shifts.append((int(e), need * np.clip((hl + 1.5 + ramp_m - a) / ramp_m, 0.0, 1.0)))
+            prof = need * np.clip((hl + 1.5 + ramp_m - a) / ramp_m, 0.0, 1.0)
+            if prof[0] > 0 or prof[-1] > 0:  # the ramp would not fit on this lane: too near its junction
+                hide[k] = True
+                break
+            shifts.append((int(e), prof))
         if hide[k]:
             continue
         kept.append(k)
