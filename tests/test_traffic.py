@@ -182,3 +182,16 @@ def test_real_carla_town01(carla_data):
     assert len(frames[-1]) > 10
     for f in frames[::5]:
         assert not _pair_overlaps(f)
+
+
+def test_too_close_matches_the_full_distance_matrix():
+    from bevbench.towns.walkers import too_close
+
+    rng = np.random.default_rng(0)
+    for k in range(100):
+        x, y = rng.uniform(0, 20, 60), rng.uniform(0, 20, 60)
+        if k % 2:
+            x = np.round(x)  # lined up along y, as on a sidewalk
+        d = np.hypot(x[:, None] - x[None], y[:, None] - y[None])
+        np.fill_diagonal(d, np.inf)
+        assert np.array_equal(too_close(x, y, 0.75), (d < 0.75).any(1))

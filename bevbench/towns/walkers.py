@@ -34,17 +34,19 @@ CLOTHES = np.array([(40, 40, 45), (200, 30, 30), (30, 60, 150), (230, 230, 225),
 
 
 def too_close(x: np.ndarray, y: np.ndarray, sep: float) -> np.ndarray:
-    """[N] bool: points with another point closer than ``sep`` (neighbours in x order, so about O(N log N))."""
+    """[N] bool: points with another point closer than ``sep``. Sorted by ``x + 0.618 y`` (pedestrians line up
+    along x or y on the sidewalks, rarely along that skew), two points that close are within ``1.618 sep``
+    in that key, so only a few neighbours in key order are compared."""
     n = len(x)
     out = np.zeros(n, bool)
-    order = np.argsort(x, kind="stable")
-    xs, ys = x[order], y[order]
+    key = x + 0.618 * y
+    order = np.argsort(key, kind="stable")
+    ks, xs, ys = key[order], x[order], y[order]
     for k in range(1, n):
-        dx = xs[k:] - xs[:-k]  # [n-k] >= 0
-        near = dx < sep
+        near = ks[k:] - ks[:-k] < 1.618 * sep  # [n-k]
         if not near.any():
             break
-        hit = near & ((dx**2 + (ys[k:] - ys[:-k]) ** 2) < sep**2)
+        hit = near & (((xs[k:] - xs[:-k]) ** 2 + (ys[k:] - ys[:-k]) ** 2) < sep**2)
         out[order[k:][hit]] = True
         out[order[:-k][hit]] = True
     return out
