@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from bevbench.towns.actors import PEDESTRIAN, ActorFrame
+from bevbench.towns.ego_track import box_corners, boxes_overlap
 from bevbench.towns.lane_graph import STEP_M, SidewalkGraph, corridor_mask, sidewalk_graph
 
 SUBLANES_M = (0.4, 1.0, 1.6)
@@ -273,8 +274,6 @@ class Walkers:
                 st[k][undo] = old[k][undo]
 
     def _clear_ego(self, t: float) -> None:
-        from bevbench.towns.traffic import box_corners, boxes_overlap
-
         st = self.st
         ex, ey, _ = self.ego.pose(t)
         close = np.flatnonzero(np.hypot(st["px"] - ex, st["py"] - ey) < 3.6)  # ego half diagonal + walker + pad
