@@ -14,7 +14,14 @@ breakdown per stage, and the load average at the start and the end.
 
 ``--set`` takes config overrides (as ``bevbench generate --set``). With traffic the report adds ``traffic``: the
 simulation's seconds per route (it runs once over a route's whole drive, whatever its frame count) and its cost
-per sample here and projected at the full preset's frames per route.
+per sample here and projected at the full preset's frames per route. ``--routes N`` renders only the first N
+training routes (``--samples`` spread over them): ``--routes 2 --samples 4286`` renders the paper preset's mean
+2,143 frames per route, so the simulation is paid over as many frames as in the real preset. ``--baseline``
+first measures the same routes and samples without traffic (``vehicles_per_km = pedestrians_per_km = 0``) in
+the same process and adds ``baseline`` and the rate ratio (this box is shared: compare within one report).
+
+    python benchmarks/generate.py --preset paper --routes 2 --samples 4286 --baseline \
+        --set generate.vehicles_per_km=20 generate.pedestrians_per_km=20 --out reports/benchmarks/generate_traffic.json
 """
 from __future__ import annotations
 
@@ -37,13 +44,14 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=540, help="frames to render (>= 500 for the issue's figure)")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--keep", default=None, help="keep the rendered dataset in this folder")
+    ap.add_argument("--routes", type=int, default=0, help="render only the first N training routes (0: all)")
+    ap.add_argument("--baseline", action="store_true", help="also measure without traffic, same process, first")
     ap.add_argument("--set", nargs="+", action="append", default=[], metavar="KEY=VALUE",
                     help="config overrides as for bevbench generate, e.g. --set generate.vehicles_per_km=20 generate.pedestrians_per_km=20")
     args = ap.parse_args(argv)
 
     from bevbench.config import parse_route_list, resolve
     from bevbench.data.format import atomic_write_json
-    from bevbench.data.generate import generate_dataset
 
     user = {}
     for item in (kv for group in args.set for kv in group):
@@ -52,7 +60,33 @@ def main(argv=None) -> int:
         k, v = item.split("=", 1)
         user[k] = v
     cfg0 = resolve(args.preset, user)
-    n_routes = len(parse_route_list(cfg0.generate.train))
+    train = parse_route_list(cfg0.generate.train)
+    n_routes_preset = len(train)
+    if args.routes:
+        train = train[: args.routes]
+        user = user | {"generate.train": ",".join(f"{t}:{r:02d}" for t, r in train)}
+    report = {}
+    if args.baseline:
+        base = measure(args, user | {"generate.vehicles_per_km": "0", "generate.pedestrians_per_km": "0"}, cfg0, len(train),
+                       n_routes_preset, keep=False)
+        report = measure(args, user, cfg0, len(train), n_routes_preset)
+        report["baseline"] = base
+        if base["samples_per_s"] and report["samples_per_s"]:
+            report["samples_per_s_ratio_to_baseline"] = round(report["samples_per_s"] / base["samples_per_s"], 3)
+        report["cpu_ms_per_sample_ratio_to_baseline"] = round(report["cpu_ms_per_sample"] / base["cpu_ms_per_sample"], 3)
+    else:
+        report = measure(args, user, cfg0, len(train), n_routes_preset)
+    atomic_write_json(args.out, report)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def measure(args, user: dict, cfg0, n_routes: int, n_routes_preset: int, keep: bool = True) -> dict:
+    """One generate run of ``args.samples`` frames over ``n_routes`` training routes with ``user`` overrides
+    (``keep``: into ``args.keep`` when given; the baseline always renders into a temporary folder)."""
+    from bevbench.config import resolve
+    from bevbench.data.generate import generate_dataset
+
     cap = math.ceil(args.samples / n_routes)
     overrides = user | {"generate.val": "", "generate.test": "", "generate.max_frames_per_route": cap}
     if args.workers:
@@ -60,7 +94,7 @@ def main(argv=None) -> int:
     cfg = resolve(args.preset, overrides)
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bevbench-bench-") as tmp:
-        out = Path(args.keep) if args.keep else Path(tmp) / "ds"
+        out = Path(args.keep) if args.keep and keep else Path(tmp) / "ds"
         res = generate_dataset(cfg, out, progress=True)
     n = res["rendered_frames"]
     bytes_total = sum(s["bytes"] for s in res["summary"].values())
@@ -110,7 +144,7 @@ def main(argv=None) -> int:
         # the traffic of a route is simulated once over its whole drive, whatever its frame count: here over
         # `cap` frames, in the full preset over (its training frames / routes); project the per-sample cost there
         sim_s_per_route = res["timing"]["traffic"] / max(len(res["plan"]), 1)
-        full_per_route = cfg0.generate.frames_train / max(n_routes, 1)
+        full_per_route = cfg0.generate.frames_train / max(n_routes_preset, 1)
         full_ms = 1000.0 * sim_s_per_route / full_per_route
         here_ms = 1000.0 * res["timing"]["traffic"] / max(n, 1)
         report["traffic"] = {
@@ -121,9 +155,7 @@ def main(argv=None) -> int:
             "simulation_ms_per_sample_full_preset": round(full_ms, 3),
             "samples_per_s_if_cpu_bound_on_2_free_cores_full_preset": round(2000.0 / max(cpu_ms - here_ms + full_ms, 1e-9), 1),
         }
-    atomic_write_json(args.out, report)
-    print(json.dumps(report, indent=2))
-    return 0
+    return report
 
 
 if __name__ == "__main__":
