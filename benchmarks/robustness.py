@@ -1,7 +1,8 @@
 """Runtime of the robustness benchmark: the whole catalogue for the six models of a sweep on 2 CPU cores.
 
     python benchmarks/robustness.py [--preset quick] [--frames 16] [--project-frames 300] \\
-        [--workers 2] [--threads 1] [--corruptions NAME ...] --out reports/benchmarks/robustness.json
+        [--workers 2] [--threads 1] [--corruptions NAME ...] [--no-fold] [--precision bf16-mixed] [--devices N] \\
+        [--baseline] --out reports/benchmarks/robustness.json
 
 The six study models of the preset (``sweep.grid``: CVT 3/4 cameras and UNet 4 cameras, focal and L1) are built
 with random weights: the cost of a forward pass does not depend on the weights, so this measures what a
@@ -15,6 +16,12 @@ JSON keys: ``wall_s`` and ``cpu_s`` (main process + loader workers) of the run, 
 (+ checkpoint loading, not measured here: about 1 s per model), ``target_s`` (900: the issue's 15 minutes) and
 ``meets_target``; ``passes`` (model seconds per pass), ``forward_calls``, ``backbone_cache`` hit counts, the
 machine (cores, load average before and after: other processes make the figures pessimistic).
+
+``--no-fold``, ``--precision`` and ``--devices`` choose the fast path's options as ``bevbench robustness`` does
+(default: folded BatchNorms, fp32, 1 process). ``--baseline`` first runs the baseline (no fold, fp32, 1 process)
+in the same process on the same data, then the chosen path, and writes both (``baseline``, ``fast``) with
+``speedup_wall`` / ``speedup_cpu`` and ``max_iou_diff`` (the largest IoU difference of any model, corruption,
+severity and channel between the two: the price of the fast path's numerics).
 """
 from __future__ import annotations
 
@@ -31,54 +38,49 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="quick")
-    ap.add_argument("--frames", type=int, default=16, help="frames evaluated (over 2 synthetic routes)")
-    ap.add_argument("--project-frames", type=int, default=300, help="frames per split the projection is for")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as the command; 0: torch's default)")
-    ap.add_argument("--batch-size", type=int, default=8)
-    ap.add_argument("--corruptions", nargs="+", default=None)
-    ap.add_argument("--out", required=True)
-    args = ap.parse_args(argv)
-
+def _models(preset: str):
+    """The six study models of the preset's sweep grid, random weights seeded 0 (fresh: folding is in place)."""
     import torch
 
     from bevbench.config import resolve
     from bevbench.data.datamodule import camera_names
-    from bevbench.data.synthetic import write_synthetic_dataset
-    from bevbench.robustness.catalogue import make_selection
-    from bevbench.robustness.runner import LoadedModel, evaluate_models
+    from bevbench.robustness.runner import LoadedModel
     from bevbench.training.module import BevModule
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    base = resolve(args.preset)
-    load_before = os.getloadavg()[0]
-    with tempfile.TemporaryDirectory(prefix="bevbench-robust-bench-") as tmp:
-        per_route = math.ceil(args.frames / 2)
-        data = write_synthetic_dataset(Path(tmp) / "data", [("Town02", 0), ("Town02", 1)], per_route, rig=base.rig, bev=base.bev)
-        models = []
-        t0 = time.perf_counter()
-        for entry in base.sweep.grid:
-            cfg = resolve(args.preset, {"model.name": entry["model"], "loader.cameras": entry["cameras"], "train.loss": entry["loss"]})
-            torch.manual_seed(0)
-            module = BevModule(cfg.to_dict()).eval()
-            label = f"{entry['model']}-{entry['loss']}-{entry['cameras']}cam"
-            models.append(LoadedModel(label, label, module, camera_names(cfg.loader), float(module.threshold)))
-        build_s = time.perf_counter() - t0
-        sel = make_selection(args.corruptions)
-        rows, rt, notes, n = evaluate_models(models, data, "Town02", sel, frames=args.frames, workers=args.workers,
-                                             batch_size=args.batch_size)
+    base = resolve(preset)
+    models = []
+    for entry in base.sweep.grid:
+        cfg = resolve(preset, {"model.name": entry["model"], "loader.cameras": entry["cameras"], "train.loss": entry["loss"]})
+        torch.manual_seed(0)
+        module = BevModule(cfg.to_dict()).eval()
+        label = f"{entry['model']}-{entry['loss']}-{entry['cameras']}cam"
+        models.append(LoadedModel(label, label, module, camera_names(cfg.loader), float(module.threshold)))
+    return models
+
+
+def measure(args, data, sel, *, fold: bool, precision: str, devices: int) -> tuple[dict, object]:
+    """One timed run of the catalogue; returns its figures and the result rows."""
+    import torch
+
+    from bevbench.robustness.runner import evaluate_models
+
+    t0 = time.perf_counter()
+    models = _models(args.preset)
+    build_s = time.perf_counter() - t0
+    kw = dict(frames=args.frames, batch_size=args.batch_size, fold=fold, precision=precision)
+    if devices > 1:
+        from bevbench.robustness.parallel import evaluate_parallel
+
+        rows, rt, notes, n = evaluate_parallel(models, data, "Town02", sel, devices=devices, threads=args.threads,
+                                               workers=-(-args.workers // devices), **kw)
+    else:
+        rows, rt, notes, n = evaluate_models(models, data, "Town02", sel, workers=args.workers, **kw)
     per_frame = (rt["wall_s"] - rt["setup_s"]) / n
     projected = rt["setup_s"] + per_frame * args.project_frames
     out = {
-        "preset": args.preset,
+        "fold": fold, "precision": precision, "devices": devices,
         "frames": n,
         "models": [m.label for m in models],
-        "corruptions": sel.corruptions,
-        "severities": sel.severities,
         "evaluations": int(len(rows)),
         "applicable_evaluations": int(rows["applicable"].sum()),
         "wall_s": round(rt["wall_s"], 2),
@@ -88,25 +90,88 @@ def main(argv: list[str] | None = None) -> int:
         "setup_s": round(rt["setup_s"], 2),
         "model_build_s": round(build_s, 2),
         "per_frame_wall_s": round(per_frame, 3),
-        "per_frame_cpu_s": round((rt["cpu_s"]) / n, 3),
+        "per_frame_cpu_s": round(rt["cpu_s"] / n, 3),
         "project_frames": args.project_frames,
         "projected_wall_s": round(projected, 1),
         "projected_cpu_s": round(rt["cpu_s"] / n * args.project_frames, 1),
+        "projected_wall_2cores_ideal_s": round(rt["cpu_s"] / n * args.project_frames / 2, 1),
         "target_s": 900,
         "meets_target": bool(projected <= 900),
         "forward_calls": rt["forward_calls"],
         "backbone_cache": rt["backbone_cache"],
         "passes": rt["passes"],
-        "workers": args.workers,
-        "batch_size": args.batch_size,
+        "per_rank": rt.get("per_rank"),
         "torch_threads": torch.get_num_threads(),
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.machine(), "torch": torch.__version__,
-                    "load_avg_1min_before": round(load_before, 2), "load_avg_1min_after": round(os.getloadavg()[0], 2)},
         "notes": notes,
     }
+    return out, rows
+
+
+def max_iou_diff(a, b) -> float:
+    """Largest |IoU| difference between two runs' rows over every model, instance, variant and channel."""
+    key = ["model", "corruption", "severity", "variant"]
+    cols = [c for c in a.columns if c.startswith("iou_")]
+    m = a.merge(b, on=key, suffixes=("_a", "_b"))
+    assert len(m) == len(a) == len(b)
+    d = [(m[f"{c}_a"] - m[f"{c}_b"]).abs().max() for c in cols]
+    return float(max(x for x in d if x == x)) if d else 0.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--frames", type=int, default=16, help="frames evaluated (over 2 synthetic routes)")
+    ap.add_argument("--project-frames", type=int, default=300, help="frames per split the projection is for")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as the command; 0: torch's default)")
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--corruptions", nargs="+", default=None)
+    ap.add_argument("--no-fold", action="store_true", help="fast path without BatchNorm folding")
+    ap.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"])
+    ap.add_argument("--devices", type=int, default=1)
+    ap.add_argument("--baseline", action="store_true", help="also run the baseline (no fold, fp32, 1 process) first and compare")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from bevbench.config import resolve
+    from bevbench.data.synthetic import write_synthetic_dataset
+    from bevbench.robustness.catalogue import make_selection
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = resolve(args.preset)
+    load_before = os.getloadavg()[0]
+    sel = make_selection(args.corruptions)
+    out = {"preset": args.preset, "corruptions": sel.corruptions, "severities": sel.severities, "workers": args.workers,
+           "batch_size": args.batch_size}
+    with tempfile.TemporaryDirectory(prefix="bevbench-robust-bench-") as tmp:
+        per_route = math.ceil(args.frames / 2)
+        data = write_synthetic_dataset(Path(tmp) / "data", [("Town02", 0), ("Town02", 1)], per_route, rig=base.rig, bev=base.bev)
+        if args.baseline:
+            out["baseline"], rows_base = measure(args, data, sel, fold=False, precision="32-true", devices=1)
+        fast, rows = measure(args, data, sel, fold=not args.no_fold, precision=args.precision, devices=args.devices)
+    if args.baseline:
+        out["fast"] = fast
+        b = out["baseline"]
+        out["speedup_wall"] = round(b["wall_s"] / fast["wall_s"], 3)
+        out["speedup_cpu"] = round(b["cpu_s"] / fast["cpu_s"], 3)
+        out["speedup_per_frame_wall"] = round(b["per_frame_wall_s"] / fast["per_frame_wall_s"], 3)
+        out["max_iou_diff"] = round(max_iou_diff(rows_base, rows), 6)
+    else:
+        out.update(fast)
+    out["machine"] = {"cpu_count": os.cpu_count(), "platform": platform.machine(), "torch": torch.__version__,
+                      "load_avg_1min_before": round(load_before, 2), "load_avg_1min_after": round(os.getloadavg()[0], 2)}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
-    print(json.dumps({k: out[k] for k in ("frames", "wall_s", "cpu_s", "per_frame_wall_s", "projected_wall_s", "meets_target")}))
+    keys = ("frames", "wall_s", "cpu_s", "per_frame_wall_s", "per_frame_cpu_s", "projected_wall_s", "meets_target")
+    for name in ("baseline", "fast") if args.baseline else ():
+        print(name, json.dumps({k: out[name][k] for k in keys}))
+    if args.baseline:
+        print(json.dumps({k: out[k] for k in ("speedup_wall", "speedup_cpu", "speedup_per_frame_wall", "max_iou_diff")}))
+    else:
+        print(json.dumps({k: out[k] for k in keys}))
     return 0
 
 

@@ -29,6 +29,13 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=2, help="loader worker processes applying the image corruptions (default 2)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the main process (default 1: on a busy 2-core machine "
                    "2 threads cost 4-7x the CPU time in OpenMP spin-waits; 0 = torch's default)")
+    p.add_argument("--no-fold", action="store_true", help="keep the BatchNorms (default: folded into the convolutions, "
+                   "the same logits to 1e-4 and 10-20 %% faster)")
+    p.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"],
+                   help="32-true (default) or bf16-mixed: CPU bf16 autocast, faster on CPUs with AVX-512 BF16 / AMX, "
+                   "IoUs within about 0.01 of fp32 (docs/robustness.md, Speed)")
+    p.add_argument("--devices", type=int, default=1, metavar="N",
+                   help="split the models over N CPU processes (Lightning Fabric ddp_spawn; default 1); --workers are shared out")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
     p.add_argument("--no-log", action="store_true", help="log nothing to MLflow (no metrics on the children, no files on the parent)")
     p.set_defaults(func=run)
@@ -53,6 +60,9 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         log_to_mlflow=not args.no_log,
         progress=True,
+        fold=not args.no_fold,
+        precision=args.precision,
+        devices=args.devices,
     )
     for model, s in result.summary.items():
         print(f"{model:>16}: clean mIoU {s['clean_mean_iou']:.3f}  mRR {s['mrr']:.3f}  worst {s['worst'] or '-'} ({s['worst_rr']:.2f})")

@@ -15,9 +15,15 @@ perturbed (the UNet, which takes no calibration) gets its clean prediction for t
 model that cannot run with one camera fewer (the UNet stacks a fixed number of cameras) has ``camera-removed``
 reported as not applicable, never zero-filled. IoU is dataset-level per channel (``BevIoU``, torchmetrics) over
 the chosen frames, at each model's own threshold.
+
+Speed options (docs/robustness.md, Speed): ``fold`` folds each model's BatchNorms into the convolutions before
+anything runs (:func:`bevbench.models.fold.fold_batchnorm`, same logits to 1e-4), ``precision="bf16-mixed"``
+runs every forward under ``torch.autocast("cpu", torch.bfloat16)``, and ``devices`` > 1 splits the models over
+that many CPU processes (:mod:`bevbench.robustness.parallel`).
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import resource
@@ -40,6 +46,26 @@ from bevbench.robustness.ops import ImageCorruptor, apply_instance, translation_
 log = logging.getLogger(__name__)
 
 CHANNEL_NAMES = tuple(fmt.CHANNELS)
+PRECISIONS = ("32-true", "bf16-mixed")  # --precision of the robustness pass
+
+
+def _never() -> bool:
+    return False
+
+
+def check_precision(precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS` ("32" is "32-true"), else a :class:`BevbenchError`."""
+    p = "32-true" if str(precision) in ("32", "fp32") else str(precision)
+    if p not in PRECISIONS:
+        raise BevbenchError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}", field="--precision")
+    return p
+
+
+def autocast(precision: str):
+    """The context the model forwards run in: bf16 autocast on CPU for "bf16-mixed", nothing for fp32."""
+    if precision == "bf16-mixed":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 @dataclass
@@ -233,11 +259,16 @@ def evaluate_models(
     batch_size: int = 8,
     workers: int = 2,
     progress: bool = False,
+    fold: bool = True,
+    precision: str = "32-true",
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
-    """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``.
+    """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
+    BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast.
 
     Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
     """
+    from bevbench.models.fold import fold_batchnorm
+
     from rich.progress import Progress
 
     from bevbench.config import parse_route_list
@@ -248,6 +279,7 @@ def evaluate_models(
 
     if frames < 0:
         raise BevbenchError(f"must be >= 0, got {frames}", field="--frames")
+    precision = check_precision(precision)
     if batch_size <= 0 or workers < 0:
         raise BevbenchError(f"batch size must be > 0 and workers >= 0, got {batch_size}, {workers}", field="--batch-size/--workers")
     t_wall, t_cpu = time.perf_counter(), time.process_time()
@@ -271,8 +303,10 @@ def evaluate_models(
 
     # probe each model on one batch, then plan the passes and instances
     sample = finalize_batch(_collate([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]]))
+    folded = {m.label: fold_batchnorm(m.module.eval()) if fold else 0 for m in models}
     for m in models:
-        probe(m, sample)
+        with autocast(precision):
+            probe(m, sample)
         m.cache = attach(m.module.net)
     passes, per_model, scenes = plan(models, sel)
     bases = [torch.utils.data.Subset(base, subset.tolist())]
@@ -299,9 +333,11 @@ def evaluate_models(
         for insts in per_model[m.label]:
             for inst in insts:
                 if inst.applicable:
-                    metrics[(m.label, inst)] = BevIoU(m.threshold)
+                    metrics[(m.label, inst)] = metric = BevIoU(m.threshold)
+                    # under --devices N each process has its own models: torchmetrics must not all-reduce the states
+                    metric.jaccard.distributed_available_fn = _never
     n_forward = 0
-    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode():
+    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode(), autocast(precision):
         task = bar.add_task(f"robustness {town}", total=len(batches))
         for batch in loader:
             p = batch.pop("pass")[0]
@@ -360,6 +396,10 @@ def evaluate_models(
         "workers": int(workers),
         "batch_size": int(batch_size),
         "forward_calls": n_forward,
+        "fold": bool(fold),
+        "folded_batchnorms": folded,
+        "precision": precision,
+        "devices": 1,
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
         "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
     }
@@ -381,17 +421,24 @@ def run_robustness(
     threads: int = 0,
     log_to_mlflow: bool = True,
     progress: bool = False,
+    fold: bool = True,
+    precision: str = "32-true",
+    devices: int = 1,
 ) -> RobustnessResult:
     """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
     (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
     ``log_to_mlflow`` is False, log ``{town}-robust/...`` metrics on each child and the files on the parent.
-    ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default)."""
+    ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default). ``fold``,
+    ``precision`` and ``devices`` are the speed options (module docstring)."""
     from bevbench.report.build import find_data_dir
     from bevbench.report.data import load_sweep
     from bevbench.robustness import outputs
     from bevbench.training.run import routes_for
 
     sel = selection or cat.make_selection()
+    precision = check_precision(precision)
+    if devices < 1:
+        raise BevbenchError(f"must be >= 1, got {devices}", field="--devices")
     if threads < 0:
         raise BevbenchError(f"must be >= 0, got {threads}", field="--threads")
     if threads:
@@ -405,8 +452,14 @@ def run_robustness(
     notes: list[str] = []
     models = load_models(sweep, Path(tempfile.mkdtemp(prefix="bevbench-robust-")), notes)
     load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
-    rows, runtime, more, n = evaluate_models(models, data, town, sel, frames=frames, seed=seed, batch_size=batch_size,
-                                             workers=workers, progress=progress)
+    kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision)
+    if devices > 1 and len(models) > 1:
+        from bevbench.robustness.parallel import evaluate_parallel
+
+        rows, runtime, more, n = evaluate_parallel(models, data, town, sel, devices=devices, threads=threads,
+                                                   workers=-(-int(workers) // int(devices)), **kwargs)
+    else:
+        rows, runtime, more, n = evaluate_models(models, data, town, sel, workers=workers, **kwargs)
     runtime["load_s"] = load_s
     runtime["wall_s"] += load_s
     runtime["cpu_s"] += load_cpu

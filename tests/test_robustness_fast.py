@@ -1,0 +1,101 @@
+"""The fast path of the robustness pass: BatchNorm folding gives the same logits, bf16 autocast stays close to
+fp32, and the models split over 2 CPU processes give the same robustness.json numbers as one process."""
+from __future__ import annotations
+
+import copy
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from bevbench.config import resolve
+from bevbench.models.fold import fold_batchnorm
+from bevbench.training.module import BevModule
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+
+def _module(name: str) -> BevModule:
+    torch.manual_seed(0)
+    module = BevModule(resolve("smoke", {"model.name": name, "loader.cameras": 4}).to_dict()).eval()
+    g = torch.Generator().manual_seed(3)
+    for m in module.modules():  # trained-looking statistics, so that folding has something to fold
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.2)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+    return module
+
+
+@pytest.mark.parametrize("name", ["cvt", "unet"])
+def test_folded_model_gives_the_same_logits(name, one_torch_thread):
+    from synthetic_batch import synthetic_batch
+
+    module = _module(name)
+    batch = synthetic_batch(resolve("smoke"), 4, 2, seed=1)
+    folded = copy.deepcopy(module)
+    n = fold_batchnorm(folded)
+    assert n > 50  # every conv -> BN pair of the EfficientNet and the decoder
+    encoder = folded.net.backbone if name == "cvt" else folded.net.encoder
+    assert not [m for m in encoder.modules() if isinstance(m, torch.nn.BatchNorm2d)]  # none left in the EfficientNet
+    acts = [m for m in encoder.modules() if isinstance(m, torch.nn.SiLU)]
+    assert acts  # timm's BatchNormAct2d: the activation is kept
+    with torch.inference_mode():
+        ref, out = module(batch), folded(batch)  # [B,3,h,w] logits
+    assert ref.shape == out.shape
+    assert (ref - out).abs().max().item() < 1e-4
+    with pytest.raises(ValueError, match="eval mode"):
+        fold_batchnorm(copy.deepcopy(module).train())
+
+
+CORRUPTIONS = ["camera-crash", "extrinsic-yaw", "fog"]
+
+
+def _robustness(smoke_sweep, out: Path, *extra: str) -> dict:
+    import json
+
+    from bevbench.cli import main
+
+    argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(out), "--frames", "4",
+            "--corruptions", *CORRUPTIONS, "--severities", "1", "3", "--workers", "0", "--threads", "1", "--no-log", *extra]
+    assert main(argv) == 0
+    return json.loads((out / "robustness.json").read_text())
+
+
+def _ious(js: dict) -> dict:
+    return {(r["model"], r["corruption"], r["severity"], r["variant"]): {k: v for k, v in r.items() if k.startswith("iou_")}
+            for r in js["variants"]}
+
+
+def test_devices_2_and_bf16_on_the_smoke_sweep(smoke_sweep, tmp_path):
+    one = _robustness(smoke_sweep, tmp_path / "one")
+    two = _robustness(smoke_sweep, tmp_path / "two", "--devices", "2")
+    assert one["runtime"]["fold"] and one["runtime"]["precision"] == "32-true" and two["runtime"]["devices"] == 2
+    assert len(two["runtime"]["per_rank"]) == 2
+    assert [r["model"] for r in two["variants"]] == [r["model"] for r in one["variants"]]  # model order kept
+    assert _ious(two) == _ious(one)  # the same numbers from 2 processes
+    assert two["results"] == one["results"] and two["summary"] == one["summary"]
+    assert two["runtime"]["forward_calls"] == one["runtime"]["forward_calls"]
+    unfolded = _robustness(smoke_sweep, tmp_path / "unfolded", "--no-fold")
+    bf16 = _robustness(smoke_sweep, tmp_path / "bf16", "--precision", "bf16-mixed")
+    assert not unfolded["runtime"]["fold"] and bf16["runtime"]["precision"] == "bf16-mixed"
+    ref = _ious(one)
+    for other, tol in ((unfolded, 1e-3), (bf16, 0.05)):
+        got = _ious(other)
+        assert got.keys() == ref.keys()
+        diff = max(abs(got[k][c] - ref[k][c]) for k in ref for c in ref[k] if ref[k][c] == ref[k][c])
+        assert diff <= tol, diff
+
+
+def test_bad_precision_and_devices_are_user_errors():
+    from bevbench.errors import BevbenchError
+    from bevbench.robustness.runner import check_precision
+
+    assert check_precision("32") == "32-true" and check_precision("bf16-mixed") == "bf16-mixed"
+    with pytest.raises(BevbenchError, match="--precision"):
+        check_precision("16-mixed")
+    from bevbench.robustness.parallel import shares
+
+    assert shares(6, 2) == [[0, 2, 4], [1, 3, 5]] and shares(2, 3) == [[0], [1], []]
