@@ -103,18 +103,17 @@ def test_other_seed_changes_images_and_reusing_the_folder_is_an_error(reference,
     assert b.is_file() and b.read_bytes() != a  # other lighting (and spacing)
 
 
-def test_kill_and_resume_equals_uninterrupted_run(reference, tmp_path, cache_dir):
-    ref, _ = reference
-    out = tmp_path / "killed"
-    env = dict(os.environ, BEVBENCH_CACHE=str(cache_dir.parent / "cli-cache"), PYTHONPATH=str(REPO))
-    cmd = [sys.executable, "-m", "bevbench.cli", "generate", "--preset", "smoke", "--out", str(out), "--workers", "2", "--quiet", *TINY]
+def kill_midway_then_rerun(cmd: list[str], env: dict, out: Path, ref: Path, min_jpgs: int, poll_s: float = 0.05) -> None:
+    """Start ``cmd`` (a generate run into ``out``), SIGKILL its process group once ``min_jpgs`` images are on
+    disk, check it really was interrupted, rerun it to the end and check ``out`` equals the reference ``ref``
+    (checksums.csv included: the kept frames' entries are hashed from their files)."""
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.time() + 240
     try:
         while time.time() < deadline:  # kill once some frames are on disk but the run is not finished
-            if len(list(out.rglob("*.jpg"))) >= 12 or proc.poll() is not None:
+            if len(list(out.rglob("*.jpg"))) >= min_jpgs or proc.poll() is not None:
                 break
-            time.sleep(0.05)
+            time.sleep(poll_s)
         assert proc.poll() is None, f"finished before it could be killed: {proc.stderr.read().decode()[-500:]}"
         os.killpg(proc.pid, signal.SIGKILL)
     finally:
@@ -124,7 +123,15 @@ def test_kill_and_resume_equals_uninterrupted_run(reference, tmp_path, cache_dir
     assert checksums(out) != checksums(ref)  # really interrupted
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-800:]
-    assert checksums(out) == checksums(ref)  # checksums.csv included: the kept frames' entries hashed from their files
+    assert checksums(out) == checksums(ref)
+
+
+def test_kill_and_resume_equals_uninterrupted_run(reference, tmp_path, cache_dir):
+    ref, _ = reference
+    out = tmp_path / "killed"
+    env = dict(os.environ, BEVBENCH_CACHE=str(cache_dir.parent / "cli-cache"), PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "bevbench.cli", "generate", "--preset", "smoke", "--out", str(out), "--workers", "2", "--quiet", *TINY]
+    kill_midway_then_rerun(cmd, env, out, ref, min_jpgs=12)
     from bevbench.data.check import check_dataset
 
     problems, counts = check_dataset(out, decode=False)

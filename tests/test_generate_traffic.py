@@ -1,10 +1,7 @@
 """Generator with traffic (generate.variant=traffic): actors in the images and the BEV's vehicle / pedestrian
 channels, the manifest's traffic entry, byte-identical output for 1 or 2 workers and after kill -9 + resume."""
 import os
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +11,7 @@ from bevbench.config import resolve
 from bevbench.data import format as fmt
 from bevbench.data.generate import generate_dataset
 
-from test_generate import checksums
+from test_generate import checksums, kill_midway_then_rerun
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--set", "generate.train=Town02:00-01", "--set", "generate.val=", "--set", "generate.test=",
@@ -69,23 +66,7 @@ def test_traffic_kill_and_resume_equals_uninterrupted_run(reference, tmp_path, c
     out = tmp_path / "killed"
     env = dict(os.environ, BEVBENCH_CACHE=str(cache_dir.parent / "cli-cache"), PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "bevbench.cli", "generate", "--preset", "smoke", "--out", str(out), "--workers", "2", "--quiet", *TINY]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    deadline = time.time() + 240
-    try:
-        while time.time() < deadline:  # kill once some frames are on disk but the run is not finished
-            if len(list(out.rglob("*.jpg"))) >= 8 or proc.poll() is not None:
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, f"finished before it could be killed: {proc.stderr.read().decode()[-500:]}"
-        os.killpg(proc.pid, signal.SIGKILL)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert checksums(out) != checksums(ref)  # really interrupted
-    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-800:]
-    assert checksums(out) == checksums(ref)
+    kill_midway_then_rerun(cmd, env, out, ref, min_jpgs=8, poll_s=0.02)
 
 
 
