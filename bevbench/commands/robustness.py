@@ -30,10 +30,10 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads of the main process (default 1: on a busy 2-core machine "
                    "2 threads cost 4-7x the CPU time in OpenMP spin-waits; 0 = torch's default)")
     p.add_argument("--no-fold", action="store_true", help="keep the BatchNorms (default: folded into the convolutions, "
-                   "the same logits to 1e-4 and 10-20 %% faster)")
+                   "the same logits to 1e-4 and 1.35x less CPU time at the quick preset)")
     p.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"],
                    help="32-true (default) or bf16-mixed: CPU bf16 autocast, faster on CPUs with AVX-512 BF16 / AMX, "
-                   "IoUs within about 0.01 of fp32 (docs/robustness.md, Speed)")
+                   "about 1.1x on top of folding here, IoUs within 0.005 of fp32 on the smoke sweep (docs/robustness.md, Speed)")
     p.add_argument("--devices", type=int, default=1, metavar="N",
                    help="split the models over N CPU processes (Lightning Fabric ddp_spawn; default 1); --workers are shared out")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
