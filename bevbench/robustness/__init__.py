@@ -6,6 +6,7 @@
   loader workers, sensor failures and calibration errors on one model's batch).
 * :mod:`~bevbench.robustness.cache`: per-image backbone feature reuse for the CVT.
 * :mod:`~bevbench.robustness.runner`: loads the sweep's models once and evaluates them pass by pass.
+* :mod:`~bevbench.robustness.parallel`: ``--devices N``, the models split over N CPU processes (Fabric ddp_spawn).
 * :mod:`~bevbench.robustness.outputs`: tables, figure, JSON, MLflow metrics, the section of ``report.md``.
 
 See docs/robustness.md.
