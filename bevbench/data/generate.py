@@ -155,11 +155,13 @@ def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file=
     """Load the towns and routes the splits name, drive each route (``generate.driver``), and build a renderer
     and BEV targets per town. ``routes_file``: None (embedded routes), one leaderboard XML or several."""
     from bevbench.geometry import BevGrid
+    from bevbench.render.conditions import parse_force_weather
     from bevbench.render.materials import default_cache_dir
     from bevbench.render.renderer import Renderer
     from bevbench.render.rig import build_rig
     from bevbench.towns import BevTargets, load_routes, load_town
 
+    parse_force_weather(cfg.generate.force_weather)  # a bad assignment fails here, before any worker starts
     if texture_cache == "default":
         texture_cache = default_cache_dir()
     files = routes_file_list(routes_file)
@@ -280,7 +282,7 @@ def render_frames(task: tuple[str, str, int, list[int]]) -> dict[str, Any]:
         xy_yaw = (float(st["x"][frame]), float(st["y"][frame]), float(st["yaw"][frame]))
         pose = {"x": xy_yaw[0], "y": xy_yaw[1], "z": float(st["z"][frame]), "pitch": 0.0, "yaw": xy_yaw[2], "roll": 0.0}
         cond = conditions_for(cfg.generate.seed, town, rid, frame, vary=cfg.generate.weather, route_weather=route.weather,
-                              t_s=float(st["t_s"][frame]), drift=cfg.generate.weather_drift)
+                              t_s=float(st["t_s"][frame]), drift=cfg.generate.weather_drift, force=cfg.generate.force_weather)
         t1 = time.process_time()
         frame_actors = actors[frame] if actors is not None else None
         if frame_actors is not None and len(frame_actors):
