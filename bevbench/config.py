@@ -249,6 +249,7 @@ class RecordConfig:
 
     host: str = "localhost"
     port: int = 2000
+    tm_port: int = 8000  # the Traffic Manager's RPC port (moving traffic: generate.vehicles_per_km > 0)
     timeout_s: float = 20.0  # every server call, tick and sensor read
     load_timeout_s: float = 120.0  # load_world / generate_opendrive_world (a cold load of a big map is slow)
     mode: str = "teleport"  # "teleport" (set_transform along the route) | "drive" (pure pursuit + PID)

@@ -49,7 +49,7 @@ def register(subparsers) -> None:
                    help="moving vehicles (Traffic Manager) per km of driving lane (default: generate.vehicles_per_km, 0)")
     p.add_argument("--pedestrians-per-km", type=float, default=None, metavar="N",
                    help="walking pedestrians per km of sidewalk (default: generate.pedestrians_per_km, 0)")
-    p.add_argument("--tm-port", type=int, default=None, help="Traffic Manager port (default: 8000)")
+    p.add_argument("--tm-port", type=int, default=None, help="record.tm_port: Traffic Manager port (default: 8000)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key, e.g. record.fixed_delta_s=0.1")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -60,10 +60,10 @@ def run(args) -> int:
     from bevbench.config import parse_set_args, resolve
     from bevbench.record.recorder import RecordJob, record
     from bevbench.record.server import CarlaServer
-    from bevbench.record.traffic import TM_PORT
 
     overrides = parse_set_args(args.set)
-    for key, value in (("record.host", args.host), ("record.port", args.port), ("record.timeout_s", args.timeout),
+    for key, value in (("record.host", args.host), ("record.port", args.port), ("record.tm_port", args.tm_port),
+                       ("record.timeout_s", args.timeout),
                        ("record.load_timeout_s", args.load_timeout), ("record.mode", args.mode),
                        ("generate.vehicles_per_km", args.vehicles_per_km), ("generate.pedestrians_per_km", args.pedestrians_per_km)):
         if value is not None:
@@ -72,7 +72,7 @@ def run(args) -> int:
     ids = sorted({i for group in args.route_ids for i in group}) if args.route_ids else None
     job = RecordJob(
         town=args.town, out=args.out, routes_file=args.routes, route_ids=ids, spacing_m=args.spacing,
-        procedural=args.procedural, xodr_file=args.xodr, tm_port=TM_PORT if args.tm_port is None else args.tm_port,
+        procedural=args.procedural, xodr_file=args.xodr, tm_port=cfg.record.tm_port,
     )
     if job.routes_file is not None and not job.routes_file.is_file():
         from bevbench.errors import BevbenchError

@@ -28,8 +28,7 @@ import numpy as np
 
 from bevbench.errors import BevbenchError
 
-#: The Traffic Manager's RPC port (CARLA's default). Wanted as a config key ``record.tm_port``; meanwhile
-#: ``bevbench record --tm-port``.
+#: The Traffic Manager's RPC port (CARLA's default; the config's ``record.tm_port``, ``bevbench record --tm-port``).
 TM_PORT = 8000
 #: Spawn points closer than this (metres) to a start of the ego are not used.
 AVOID_RADIUS_M = 20.0
