@@ -11,7 +11,12 @@ Files (in the report folder of the town, ``reports/<sweep id>/<town>/``)::
 
 **Resilience rate** (RoboBEV): RR = IoU under the corruption / clean IoU on the same frames, per channel. The
 mean resilience rate (mRR) of a channel is the mean over corruptions of the mean over severities; the overall
-mRR is the mean of the three channels' mRR. Not-applicable results are left out (never counted as zero).
+mRR is the mean of the three study channels' mRR. Not-applicable results are left out (never counted as zero).
+
+**Optional channels**: a child trained with ``bev.channels`` adding ``vehicle`` / ``pedestrian`` gets IoU and RR
+columns for them (after the study's three); a model without them has NaN there (blank / "–" in the tables, no
+key in its JSON summary, no MLflow metric). ``mean_iou``, ``rr`` and the overall ``mrr`` stay over the study's
+three channels, so models with and without the extra channels compare on the same numbers.
 """
 from __future__ import annotations
 
@@ -32,7 +37,20 @@ from bevbench.robustness import catalogue as cat  # noqa: E402
 
 #: Channel headings as in the report's IoU tables (route = the paper's "Trajectory").
 HEADINGS = {"road": "Road", "route": "Trajectory", "lane": "Lane"}
-CHANNELS = tuple(fmt.CHANNELS)
+#: Headings of the optional channels (``bev.channels`` after the study's three), in their order.
+EXTRA_HEADINGS = {"vehicle": "Vehicle", "pedestrian": "Pedestrian"}
+CHANNELS = tuple(fmt.CHANNELS)  # the study's three: mean_iou, rr and the overall mrr are over these
+ALL_CHANNELS = (*CHANNELS, *EXTRA_HEADINGS)
+
+
+def channels_in(columns) -> list[str]:
+    """The channels with an ``iou_<channel>`` column (or ``mrr_<channel>`` key), the study's three first."""
+    cols = set(columns)
+    return [c for c in ALL_CHANNELS if c in CHANNELS or f"iou_{c}" in cols or f"mrr_{c}" in cols]
+
+
+def _heading(c: str) -> str:
+    return HEADINGS.get(c) or EXTRA_HEADINGS[c]
 FILES = ("robustness.md", "robustness.tex", "robustness.csv", "robustness.png", "robustness.json")
 START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
 
@@ -41,7 +59,9 @@ START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
 def aggregate(rows: pd.DataFrame) -> pd.DataFrame:
     """One row per model, corruption and severity: IoU per channel averaged over the camera variants, the
     resilience rate per channel (``rr_<channel>``), ``mean_iou`` and ``rr`` (means over the channels)."""
-    ious = [f"iou_{c}" for c in CHANNELS]
+    chans = channels_in(rows.columns)
+    ious = [f"iou_{c}" for c in chans]
+    rows = rows.assign(**{c: np.nan for c in ious if c not in rows.columns})
     keys = ["model", "group", "corruption", "severity"]
     ok = rows[rows["applicable"]]
     agg = ok.groupby(keys, sort=False)[ious].mean().reset_index()
@@ -52,10 +72,10 @@ def aggregate(rows: pd.DataFrame) -> pd.DataFrame:
     na = na[~na.set_index(keys).index.isin(agg.set_index(keys).index)]
     agg = pd.concat([agg, na[keys + ious + ["applicable", "note"]].assign(variants=0)], ignore_index=True)
     clean = agg[agg["corruption"] == "clean"].set_index("model")
-    for c in CHANNELS:
+    for c in chans:
         base = agg["model"].map(clean[f"iou_{c}"])
         agg[f"rr_{c}"] = np.where(base > 0, agg[f"iou_{c}"] / base.where(base > 0), np.nan)
-    agg["mean_iou"] = agg[ious].mean(axis=1, skipna=False)
+    agg["mean_iou"] = agg[[f"iou_{c}" for c in CHANNELS]].mean(axis=1, skipna=False)  # the study's three
     agg["rr"] = agg[[f"rr_{c}" for c in CHANNELS]].mean(axis=1)
     order = {n: i for i, n in enumerate(["clean", *cat.CATALOGUE])}
     agg["_o"] = agg["corruption"].map(order)
@@ -69,15 +89,18 @@ def _mrr(part: pd.DataFrame, col: str) -> float:
 
 
 def summary(agg: pd.DataFrame, models: list[str]) -> dict[str, dict[str, Any]]:
-    """Per model: clean IoU per channel and mean, mRR per channel / overall / per group, worst corruption."""
+    """Per model: clean IoU per channel and mean, mRR per channel / overall / per group, worst corruption.
+    Optional channels only for the models that predict them; mean, overall mRR and worst over the study's three."""
     out = {}
+    chans = channels_in(agg.columns)
     for m in models:
         a = agg[agg["model"] == m]
         clean = a[a["corruption"] == "clean"].iloc[0]
         cor = a[(a["corruption"] != "clean") & a["applicable"]]
-        s: dict[str, Any] = {f"clean_iou_{c}": float(clean[f"iou_{c}"]) for c in CHANNELS}
+        mine = [c for c in chans if c in CHANNELS or np.isfinite(float(clean[f"iou_{c}"]))]
+        s: dict[str, Any] = {f"clean_iou_{c}": float(clean[f"iou_{c}"]) for c in mine}
         s["clean_mean_iou"] = float(clean["mean_iou"])
-        for c in CHANNELS:
+        for c in mine:
             s[f"mrr_{c}"] = _mrr(cor, f"rr_{c}")
         vals = [s[f"mrr_{c}"] for c in CHANNELS if np.isfinite(s[f"mrr_{c}"])]
         s["mrr"] = float(np.mean(vals)) if vals else math.nan
@@ -97,11 +120,13 @@ def _f(v: float, digits: int = 3) -> str:
 
 
 def _summary_rows(summ: dict[str, dict[str, Any]], groups: list[str]) -> tuple[list[str], list[list[str]]]:
-    head = ["Model", "Clean mIoU", *[f"mRR {HEADINGS[c]}" for c in HEADINGS], "mRR", *[f"mRR {g}" for g in groups], "Worst corruption"]
+    extra = [c for c in EXTRA_HEADINGS if any(f"mrr_{c}" in s for s in summ.values())]
+    shown = [*HEADINGS, *extra]
+    head = ["Model", "Clean mIoU", *[f"mRR {_heading(c)}" for c in shown], "mRR", *[f"mRR {g}" for g in groups], "Worst corruption"]
     rows = []
     for m, s in summ.items():
         worst = f"{s['worst']} ({_f(s['worst_rr'], 2)})" if s["worst"] else "–"
-        rows.append([m, _f(s["clean_mean_iou"]), *[_f(s[f"mrr_{c}"]) for c in HEADINGS], _f(s["mrr"]),
+        rows.append([m, _f(s["clean_mean_iou"]), *[_f(s.get(f"mrr_{c}", math.nan)) for c in shown], _f(s["mrr"]),
                      *[_f(s[f"mrr_{g}"]) for g in groups], worst])
     return head, rows
 
@@ -171,24 +196,26 @@ def figure(agg: pd.DataFrame, models: list[str], title: str):
     from bevbench.report.figures import model_color
 
     corrs = [c for c in cat.CATALOGUE if c in set(agg["corruption"])]
+    shown = [*HEADINGS, *[c for c in channels_in(agg.columns) if c in EXTRA_HEADINGS and agg[f"iou_{c}"].notna().any()]]
+    k = len(shown)
     n = max(1, len(corrs))
-    blocks = 2 if n > 6 else 1
+    blocks = 2 if n > 6 and k == 3 else 1
     nrows = math.ceil(n / blocks)
     height = 1.75 * nrows + 0.9
-    fig, axes = plt.subplots(nrows, 3 * blocks, figsize=(2.35 * 3 * blocks, height), squeeze=False)
-    top = {c: max(1e-3, float(np.nanmax(agg[f"iou_{c}"].to_numpy(dtype=float))) if agg[f"iou_{c}"].notna().any() else 1e-3) for c in CHANNELS}
+    fig, axes = plt.subplots(nrows, k * blocks, figsize=(2.35 * k * blocks, height), squeeze=False)
+    top = {c: max(1e-3, float(np.nanmax(agg[f"iou_{c}"].to_numpy(dtype=float))) if agg[f"iou_{c}"].notna().any() else 1e-3) for c in shown}
     for i, corr in enumerate(corrs):
         r, b = i % nrows, i // nrows
-        for j, ch in enumerate(HEADINGS):
-            ax = axes[r][3 * b + j]
+        for j, ch in enumerate(shown):
+            ax = axes[r][k * b + j]
             for m in models:
                 a = agg[agg["model"] == m]
                 d = a[(a["corruption"] == corr) & a["applicable"]].sort_values("severity")
-                if d.empty:
+                if d.empty or d[f"iou_{ch}"].isna().all():  # a model without this optional channel
                     continue
                 clean = float(a.loc[a["corruption"] == "clean", f"iou_{ch}"].iloc[0])
                 ax.plot([0, *d["severity"]], [clean, *d[f"iou_{ch}"]], marker="o", ms=3, lw=1.3, color=model_color(m))
-            ax.set_title(f"{corr} · {HEADINGS[ch].lower()}", fontsize=8.5)
+            ax.set_title(f"{corr} · {_heading(ch).lower()}", fontsize=8.5)
             ax.set_xticks([0, 1, 2, 3], ["clean", "1", "2", "3"], fontsize=7)
             ax.tick_params(axis="y", labelsize=7)
             ax.set_xlim(-0.2, 3.2)
@@ -198,8 +225,8 @@ def figure(agg: pd.DataFrame, models: list[str], title: str):
                 ax.set_ylabel("IoU", fontsize=8)
     for i in range(len(corrs), nrows * blocks):
         r, b = i % nrows, i // nrows
-        for j in range(3):
-            axes[r][3 * b + j].axis("off")
+        for j in range(k):
+            axes[r][k * b + j].axis("off")
     handles = [Line2D([], [], color=model_color(m), marker="o", ms=4, lw=1.5, label=m) for m in models]
     fig.legend(handles=handles, loc="lower center", ncol=min(len(models), 6), fontsize=9, frameon=False)
     fig.suptitle(title, fontsize=11)
@@ -243,7 +270,8 @@ def write_outputs(result) -> list[Path]:
             f"{result.frames} frames, seed {result.seed}; {rt['wall_s']:.0f} s wall, {rt['cpu_s']:.0f} s CPU.")
     md = [f"# Robustness on {result.town}", "", what, "",
           "Resilience rate (RR) = IoU under the corruption / clean IoU on the same frames; mRR = mean over corruptions "
-          "of the mean over severities (overall: mean of the three channels). n/a = not applicable, left out of the means.",
+          "of the mean over severities (overall: mean of the study's three channels road, lane, route; vehicle / pedestrian "
+          "columns only for the models trained with them). n/a = not applicable, left out of the means.",
           "", "## Summary", "", markdown_table(sh, sr),
           "## Mean IoU of the three channels (RR in parentheses)", "",
           "Best model per row in bold; per-channel values and every camera variant in [robustness.csv](robustness.csv).", "",
@@ -255,8 +283,9 @@ def write_outputs(result) -> list[Path]:
                               f"tab:robustness-{result.town.lower()}", db)
     variants = result.rows[result.rows["variant"] != "all"]  # the camera sets of camera-crash / camera-removed
     csv = pd.concat([agg.assign(variant="all"), variants.drop(columns=["run_id"])], ignore_index=True)
-    csv = csv[["model", "group", "corruption", "severity", "variant", "applicable", *[f"iou_{c}" for c in CHANNELS],
-               *[f"rr_{c}" for c in CHANNELS], "mean_iou", "rr", "variants", "note"]]
+    chans = channels_in(agg.columns)
+    csv = csv[["model", "group", "corruption", "severity", "variant", "applicable", *[f"iou_{c}" for c in chans],
+               *[f"rr_{c}" for c in chans], "mean_iou", "rr", "variants", "note"]]
     files = {
         "robustness.md": "\n".join(md) + "\n",
         "robustness.tex": tex,
@@ -335,12 +364,12 @@ def log_to_mlflow(result) -> None:
         metrics = []
         for r in a.itertuples(index=False):
             key = "clean" if r.corruption == "clean" else f"{r.corruption}-{r.severity}"
-            for c in CHANNELS:
+            for c in channels_in(result.aggregate.columns):  # NaN (not logged) for channels the model lacks
                 v = getattr(r, f"iou_{c}")
                 if np.isfinite(v):
                     metrics.append(Metric(f"{prefix}/{key}/iou_{c}", float(v), now, 0))
         s = result.summary[m]
-        for k in ("mrr", *[f"mrr_{c}" for c in CHANNELS]):
+        for k in ("mrr", *[f"mrr_{c}" for c in ALL_CHANNELS if f"mrr_{c}" in s]):
             if np.isfinite(s[k]):
                 metrics.append(Metric(f"{prefix}/{k}", float(s[k]), now, 0))
         for i in range(0, len(metrics), 900):

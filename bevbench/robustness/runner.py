@@ -45,7 +45,7 @@ from bevbench.robustness.ops import ImageCorruptor, apply_instance, translation_
 
 log = logging.getLogger(__name__)
 
-CHANNEL_NAMES = tuple(fmt.CHANNELS)
+CHANNEL_NAMES = tuple(fmt.CHANNELS)  # the study's three, first in every model's channel list
 PRECISIONS = ("32-true", "bf16-mixed")  # --precision of the robustness pass
 
 
@@ -78,6 +78,8 @@ class LoadedModel:
     cameras: list[str]
     threshold: float
     index: list[int] = field(default_factory=list)  # positions of ``cameras`` in the loader's camera list
+    channels: list[str] = field(default_factory=lambda: list(CHANNEL_NAMES))  # its ``bev.channels`` (road, lane, route, ...)
+    bev_index: list[int] = field(default_factory=list)  # positions of ``channels`` in the loader's BEV channel list
     cache: FeatureCache | None = None
     calibration_free: bool = False  # output unchanged under perturbed K and E (checked on a batch)
     fixed_cameras: str = ""  # why the model cannot run with fewer cameras ("" = it can)
@@ -135,7 +137,8 @@ def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
                 missing.append(name)
                 continue
             module = load_checkpoint(ckpt).eval()
-            out.append(LoadedModel(name, str(run["run_id"]), module, camera_names(module.cfg.loader), float(module.threshold)))
+            out.append(LoadedModel(name, str(run["run_id"]), module, camera_names(module.cfg.loader), float(module.threshold),
+                                   channels=list(getattr(module, "channels", CHANNEL_NAMES))))
     if not out:
         raise BevbenchError(f"sweep {sweep.parent_id} has no checkpoint for any child ({', '.join(missing)}): "
                             "nothing to evaluate (artifact checkpoints/best.ckpt or best.ckpt in the run folder)", field="--sweep")
@@ -197,9 +200,32 @@ def _frame_ids(ds) -> list[tuple[str, int, int]]:
 
 
 # ----------------------------------------------------------------------------------------------- probing
+def union_channels(models: list[LoadedModel]) -> list[str]:
+    """Every BEV channel some model predicts, in ``bev.channels`` order (road, lane, route, vehicle, pedestrian)."""
+    from bevbench.config import OPTIONAL_CHANNELS, STUDY_CHANNELS
+
+    wanted = {c for m in models for c in m.channels}
+    return [c for c in (*STUDY_CHANNELS, *OPTIONAL_CHANNELS) if c in wanted]
+
+
+def check_stored_channels(models: list[LoadedModel], folder: str | Path, field: str) -> list[str]:
+    """The BEV channels stored in ``folder``'s dataset.json; a model predicting one it lacks is a one-line
+    :class:`BevbenchError` naming the manifest, ``bev_channels`` and the model."""
+    path = Path(folder) / fmt.MANIFEST
+    stored = fmt.manifest_bev_channels(fmt.read_manifest(folder), path)
+    for m in models:
+        missing = [c for c in m.channels if c not in stored]
+        if missing:
+            raise BevbenchError(f"{m.label} ({field}) predicts BEV channel(s) {', '.join(missing)} that the dataset does not store "
+                                f"(its {fmt.BEV_CHANNELS_KEY} is {', '.join(stored)}); evaluate it on a dataset generated with them",
+                                path=path, field=fmt.BEV_CHANNELS_KEY)
+    return stored
+
+
 def _model_batch(batch: dict[str, Any], m: LoadedModel) -> dict[str, Any]:
     idx = torch.tensor(m.index)
-    out = {k: batch[k] for k in ("trajectory", "bev", "town", "route", "frame", "segment")}
+    out = {k: batch[k] for k in ("trajectory", "town", "route", "frame", "segment")}
+    out["bev"] = batch["bev"] if len(m.bev_index) == batch["bev"].shape[1] else batch["bev"].index_select(1, torch.tensor(m.bev_index))  # [B,C_m,h,w]
     for k in ("images", "intrinsics", "extrinsics"):
         out[k] = batch[k].index_select(1, idx)
     return out
@@ -293,9 +319,14 @@ def evaluate_models(
     cams = [c for c in rig if any(c in m.cameras for m in models)]
     for m in models:
         m.index = [cams.index(c) for c in m.cameras]
+    check_stored_channels(models, data, "--data")
+    channels = union_channels(models)  # loaded once; each model gets its own channels (bev_index)
+    for m in models:
+        m.bev_index = [channels.index(c) for c in m.channels]
     cfg = copy.deepcopy(models[0].module.cfg)
     cfg.loader.camera_names = cams
     cfg.loader.skip_bad = False
+    cfg.bev.channels = channels
     base = BevDataModule(cfg, data).split_dataset(spec, field="--town")
     subset = frame_subset(len(base), int(frames))
     all_ids = _frame_ids(base)
@@ -313,6 +344,7 @@ def evaluate_models(
     for name, sev, folder in scenes:
         if not (Path(folder) / fmt.MANIFEST).is_file():
             raise BevbenchError("not a bevbench dataset (no dataset.json)", path=folder, field=f"--scene {name}")
+        check_stored_channels(models, folder, f"--scene {name}")
         ds = BevDataModule(cfg, folder).split_dataset(spec, field=f"--scene {name}")
         sids = _frame_ids(ds)
         if len(sids) != len(all_ids) or [sids[i] for i in subset] != ids:
@@ -333,7 +365,7 @@ def evaluate_models(
         for insts in per_model[m.label]:
             for inst in insts:
                 if inst.applicable:
-                    metrics[(m.label, inst)] = metric = BevIoU(m.threshold)
+                    metrics[(m.label, inst)] = metric = BevIoU(m.threshold, m.channels)
                     # under --devices N each process has its own models: torchmetrics must not all-reduce the states
                     metric.jaccard.distributed_available_fn = _never
     n_forward = 0
@@ -354,7 +386,7 @@ def evaluate_models(
                     if inst.group == "calibration" and m.calibration_free and clean_probs is not None:
                         probs = clean_probs
                     else:
-                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed)).float())  # [B,3,h,w]
+                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed)).float())  # [B,C_m,h,w]
                         n_forward += 1
                     if inst.corruption == "clean":
                         clean_probs = probs
@@ -374,11 +406,11 @@ def evaluate_models(
                        "severity": inst.severity, "variant": inst.variant_name, "applicable": inst.applicable, "note": inst.reason}
                 if inst.applicable:
                     values = metrics[(m.label, inst)].compute()
-                    row.update({f"iou_{c}": float(values[f"iou_{c}"]) for c in CHANNEL_NAMES})
+                    row.update({f"iou_{c}": float(values[f"iou_{c}"]) for c in m.channels})
                     if inst.group == "calibration" and m.calibration_free:
                         row["note"] = "= clean: the model's output does not depend on K and E (checked on a batch)"
                 else:
-                    row.update({f"iou_{c}": float("nan") for c in CHANNEL_NAMES})
+                    row.update({f"iou_{c}": float("nan") for c in m.channels})
                 rows.append(row)
     for m in models:
         if m.fixed_cameras and "camera-removed" in sel.corruptions:
