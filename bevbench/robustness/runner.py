@@ -16,6 +16,10 @@ model that cannot run with one camera fewer (the UNet stacks a fixed number of c
 reported as not applicable, never zero-filled. IoU is dataset-level per channel (``BevIoU``, torchmetrics) over
 the chosen frames, at each model's own threshold.
 
+Each model is scored on its own ``bev.channels`` (road, lane, route, then optional vehicle / pedestrian): the
+loader reads the union of the models' channels once (:func:`union_channels`; the dataset must store them,
+:func:`check_stored_channels`) and :func:`_model_batch` hands each model its own (``LoadedModel.bev_index``).
+
 Speed options (docs/robustness.md, Speed): ``fold`` folds each model's BatchNorms into the convolutions before
 anything runs (:func:`bevbench.models.fold.fold_batchnorm`, same logits to 1e-4), ``precision="bf16-mixed"``
 runs every forward under ``torch.autocast("cpu", torch.bfloat16)``, and ``devices`` > 1 splits the models over
