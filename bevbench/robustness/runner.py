@@ -229,7 +229,8 @@ def check_stored_channels(models: list[LoadedModel], folder: str | Path, field: 
 def _model_batch(batch: dict[str, Any], m: LoadedModel) -> dict[str, Any]:
     idx = torch.tensor(m.index)
     out = {k: batch[k] for k in ("trajectory", "town", "route", "frame", "segment")}
-    out["bev"] = batch["bev"] if len(m.bev_index) == batch["bev"].shape[1] else batch["bev"].index_select(1, torch.tensor(m.bev_index))  # [B,C_m,h,w]
+    same = not m.bev_index or m.bev_index == list(range(batch["bev"].shape[1]))  # no index set: the loader's channels
+    out["bev"] = batch["bev"] if same else batch["bev"].index_select(1, torch.tensor(m.bev_index, dtype=torch.long))  # [B,C_m,h,w]
     for k in ("images", "intrinsics", "extrinsics"):
         out[k] = batch[k].index_select(1, idx)
     return out
