@@ -5,6 +5,8 @@
 * :mod:`~bevbench.robustness.ops`: how each corruption changes the input (albumentations image filters in the
   loader workers, sensor failures and calibration errors on one model's batch).
 * :mod:`~bevbench.robustness.cache`: per-image backbone feature reuse for the CVT.
+* :mod:`~bevbench.robustness.channels`: each model's own ``bev.channels`` (their union loaded once, checked
+  against the dataset's ``bev_channels``).
 * :mod:`~bevbench.robustness.runner`: loads the sweep's models once and evaluates them pass by pass.
 * :mod:`~bevbench.robustness.parallel`: ``--devices N``, the models split over N CPU processes (Fabric ddp_spawn).
 * :mod:`~bevbench.robustness.outputs`: tables, figure, JSON, MLflow metrics, the section of ``report.md``.

@@ -17,8 +17,8 @@ reported as not applicable, never zero-filled. IoU is dataset-level per channel 
 the chosen frames, at each model's own threshold.
 
 Each model is scored on its own ``bev.channels`` (road, lane, route, then optional vehicle / pedestrian): the
-loader reads the union of the models' channels once (:func:`union_channels`; the dataset must store them,
-:func:`check_stored_channels`) and :func:`_model_batch` hands each model its own (``LoadedModel.bev_index``).
+loader reads the union of the models' channels once (:func:`~bevbench.robustness.channels.union_channels`; the dataset must store them,
+:func:`~bevbench.robustness.channels.check_stored_channels`) and :func:`_model_batch` hands each model its own (``LoadedModel.bev_index``).
 
 Speed options (docs/robustness.md, Speed): ``fold`` folds each model's BatchNorms into the convolutions before
 anything runs (:func:`bevbench.models.fold.fold_batchnorm`, same logits to 1e-4), ``precision="bf16-mixed"``
@@ -45,6 +45,7 @@ from bevbench.data import format as fmt
 from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
 from bevbench.robustness.cache import FeatureCache, attach
+from bevbench.robustness.channels import check_stored_channels, union_channels
 from bevbench.robustness.ops import ImageCorruptor, apply_instance, translation_error, yaw_error
 
 log = logging.getLogger(__name__)
@@ -204,28 +205,6 @@ def _frame_ids(ds) -> list[tuple[str, int, int]]:
 
 
 # ----------------------------------------------------------------------------------------------- probing
-def union_channels(models: list[LoadedModel]) -> list[str]:
-    """Every BEV channel some model predicts, in ``bev.channels`` order (road, lane, route, vehicle, pedestrian)."""
-    from bevbench.config import OPTIONAL_CHANNELS, STUDY_CHANNELS
-
-    wanted = {c for m in models for c in m.channels}
-    return [c for c in (*STUDY_CHANNELS, *OPTIONAL_CHANNELS) if c in wanted]
-
-
-def check_stored_channels(models: list[LoadedModel], folder: str | Path, field: str) -> list[str]:
-    """The BEV channels stored in ``folder``'s dataset.json; a model predicting one it lacks is a one-line
-    :class:`BevbenchError` naming the manifest, ``bev_channels`` and the model."""
-    path = Path(folder) / fmt.MANIFEST
-    stored = fmt.manifest_bev_channels(fmt.read_manifest(folder), path)
-    for m in models:
-        missing = [c for c in m.channels if c not in stored]
-        if missing:
-            raise BevbenchError(f"{m.label} ({field}) predicts BEV channel(s) {', '.join(missing)} that the dataset does not store "
-                                f"(its {fmt.BEV_CHANNELS_KEY} is {', '.join(stored)}); evaluate it on a dataset generated with them",
-                                path=path, field=fmt.BEV_CHANNELS_KEY)
-    return stored
-
-
 def _model_batch(batch: dict[str, Any], m: LoadedModel) -> dict[str, Any]:
     idx = torch.tensor(m.index)
     out = {k: batch[k] for k in ("trajectory", "town", "route", "frame", "segment")}
