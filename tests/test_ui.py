@@ -138,6 +138,17 @@ time.sleep(600)
 SUPERVISOR = "import sys; from bevbench import proctree; sys.exit(proctree.serve([sys.executable, '-c', sys.argv[1]], grace_s=2))"
 
 
+def _groups(procs) -> set[int]:
+    """The process groups of ``procs`` (those that have exited meanwhile left out)."""
+    out = set()
+    for p in procs:
+        try:
+            out.add(os.getpgid(p.pid))
+        except ProcessLookupError:
+            pass
+    return out
+
+
 def test_supervisor_ends_orphans_and_sigterm_ignorers_after_sigint_then_sigterm():
     """The user's sequence (Ctrl-C, then a service manager's SIGTERM) on a tree no process group holds."""
     import psutil
@@ -147,11 +158,15 @@ def test_supervisor_ends_orphans_and_sigterm_ignorers_after_sigint_then_sigterm(
     tree = [psutil.Process(sup.pid)]
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(_tree(sup.pid)) < 4:  # supervisor, child, stubborn, orphan
+        while time.monotonic() < deadline:  # supervisor, child, stubborn, orphan; each below in its own group
+            tree = _tree(sup.pid)
+            # a forked child shows up before its setsid (start_new_session runs it between fork and exec)
+            if len(tree) >= 4 and len(_groups(tree[1:])) == 3:
+                break
             time.sleep(0.1)
         tree = _tree(sup.pid)
         assert len(tree) == 4, [p.cmdline() for p in tree]
-        assert len({os.getpgid(p.pid) for p in tree[1:]}) == 3  # three process groups below the supervisor
+        assert len(_groups(tree[1:])) == 3  # three process groups below the supervisor
         t0 = time.monotonic()
         os.kill(sup.pid, signal.SIGINT)
         time.sleep(0.3)
