@@ -3,7 +3,9 @@
 ``resolve(preset, overrides)`` gives the full :class:`Config` of a run; ``config.to_dict()`` is what every run
 logs to MLflow. Every CLI flag maps onto a dotted key (``train.epochs``, ``loader.batch_size`` ...), and
 ``--set key=value`` reaches any key. Sections are owned by the subsystem they configure; add a field to a
-section with a default and, where a preset differs, in ``PRESETS``.
+section with a default and, where a preset differs, in ``PRESETS`` (:mod:`bevbench.config_presets`, with the
+variants and the study's grid; the override, route-list and channel parsing is :mod:`bevbench.config_parse`;
+both are re-exported here).
 """
 from __future__ import annotations
 
@@ -13,6 +15,11 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+# re-exported: the parsing helpers (config_parse.py) and the presets and variants (config_presets.py)
+from bevbench.config_parse import (OPTIONAL_CHANNELS, STUDY_CHANNELS, _set_field, apply_overrides,  # noqa: F401
+                                   parse_route_list, parse_set_args, per_channel, route_list_towns, validate_channels)
+from bevbench.config_presets import (DATA_VARIANT_KEY, DATA_VARIANTS, MODEL_VARIANTS, PRESETS, STUDY_GRID,  # noqa: F401
+                                     VARIANT_KEY, VARIANTS, variant_deltas)
 from bevbench.errors import BevbenchError, unknown_name
 
 
@@ -215,17 +222,6 @@ class TrainConfig:
     deterministic: bool = True  # torch deterministic algorithms (warn_only where an op has none)
 
 
-#: The study's grid (``bevbench sweep``): CVT {3, 4 cameras} x {focal, L1} and UNet 4 cameras x {focal, L1}.
-STUDY_GRID: list[dict[str, Any]] = [
-    {"model": "cvt", "cameras": 3, "loss": "focal"},
-    {"model": "cvt", "cameras": 3, "loss": "l1"},
-    {"model": "cvt", "cameras": 4, "loss": "focal"},
-    {"model": "cvt", "cameras": 4, "loss": "l1"},
-    {"model": "unet", "cameras": 4, "loss": "focal"},
-    {"model": "unet", "cameras": 4, "loss": "l1"},
-]
-
-
 @dataclass
 class SweepConfig:
     """The sweep's grid (see ``docs/sweep.md`` and :mod:`bevbench.sweep`).
@@ -326,216 +322,6 @@ class Config:
         return cfg
 
 
-#: The config key naming a model variant.
-VARIANT_KEY = "model.variant"
-#: Named model variants: bundles of dotted-key deltas from the defaults (docs/models.md has what each costs and
-#: saves). ``study`` is the study / official CVT (the defaults); ``fast`` the CPU-oriented choices. Both affect
-#: the CVT only (the UNet resizes its input to ``model.unet_input_*`` whatever the variant).
-MODEL_VARIANTS: dict[str, dict[str, Any]] = {
-    "study": {},
-    "fast": {
-        "model.cvt_image_height": 112,  # the CVT resizes the 256 x 144 camera images to 200 x 112 (same aspect)
-        "model.cvt_image_width": 200,
-        "model.cvt_taps": [3, 4],  # stride 8 / 56 ch instead of the official stride 4 / 32 ch (4x fewer keys)
-        "model.decoder_channels": [64, 32, 16],  # instead of the official 128-128-64 (the 192 x 192 stage)
-    },
-}
-#: The config key naming a data variant.
-DATA_VARIANT_KEY = "generate.variant"
-#: Named data variants (docs/dataset.md): ``study`` = the study's empty towns and its three BEV channels (the
-#: defaults); ``traffic`` = moving vehicles and pedestrians, and their footprints as two more BEV channels.
-DATA_VARIANTS: dict[str, dict[str, Any]] = {
-    "study": {},
-    "traffic": {
-        "generate.vehicles_per_km": 20.0,
-        "generate.pedestrians_per_km": 20.0,
-        "bev.channels": ["road", "lane", "route", "vehicle", "pedestrian"],
-    },
-}
-#: Every variant key and its bundles, in the order resolve() applies them.
-VARIANTS: dict[str, dict[str, dict[str, Any]]] = {VARIANT_KEY: MODEL_VARIANTS, DATA_VARIANT_KEY: DATA_VARIANTS}
-
-#: The study's BEV channels (always first, in this order) and the optional dynamic ones after them (in this
-#: order; bevbench/towns/actors.py DYNAMIC_CHANNELS).
-STUDY_CHANNELS = ("road", "lane", "route")
-OPTIONAL_CHANNELS = ("vehicle", "pedestrian")
-
-
-def validate_channels(channels: Any, field: str = "bev.channels") -> list[str]:
-    """``bev.channels`` checked: exactly road, lane, route first, then any of vehicle, pedestrian (each at most
-    once, in that order). Returns it as a list of str; anything else is a :class:`BevbenchError` naming ``field``
-    and the bad entry."""
-    if isinstance(channels, str) or not isinstance(channels, (list, tuple)):
-        raise BevbenchError(f"must be a list of channel names, got {channels!r}", field=field)
-    names = [str(c) for c in channels]
-    for i, want in enumerate(STUDY_CHANNELS):
-        if i >= len(names) or names[i] != want:
-            got = repr(names[i]) if i < len(names) else "nothing"
-            raise BevbenchError(f"entry {i} is {got}, expected {want!r} (the list starts with road, lane, route)", field=field)
-    rest, allowed = names[len(STUDY_CHANNELS):], list(OPTIONAL_CHANNELS)
-    for name in rest:
-        if name not in allowed:
-            why = "repeated or out of order" if name in OPTIONAL_CHANNELS or name in STUDY_CHANNELS else "unknown channel"
-            raise BevbenchError(f"bad entry {name!r} ({why}); after road, lane, route come any of "
-                                f"{', '.join(OPTIONAL_CHANNELS)}, each at most once, in that order", field=field)
-        allowed = allowed[allowed.index(name) + 1:]
-    return names
-
-
-def per_channel(values: Any, channels: list[str], field: str) -> list[float]:
-    """A per-channel list (``train.pos_weights``, ``train.channel_weights``) for ``channels``: as given when its
-    length matches; one value is broadcast to every channel; the study's three values (length 3) with extra
-    channels give those channels 1. Any other length is a :class:`BevbenchError` naming ``field``."""
-    try:
-        vals = [float(v) for v in values]
-    except (TypeError, ValueError) as exc:
-        raise BevbenchError(f"expected a list of numbers, got {values!r}", field=field) from exc
-    n = len(channels)
-    if len(vals) == n:
-        return vals
-    if len(vals) == 1:
-        return vals * n
-    if len(vals) == len(STUDY_CHANNELS) and n > len(vals):
-        return vals + [1.0] * (n - len(vals))
-    raise BevbenchError(f"{len(vals)} values for {n} channels ({', '.join(channels)}); give one per channel, one for all, "
-                        f"or three (road, lane, route; the other channels then get 1)", field=field)
-
-
-def variant_deltas(name: str, key: str = VARIANT_KEY) -> dict[str, Any]:
-    """Every key any variant of ``key`` (``model.variant`` | ``generate.variant``) sets, at variant ``name``'s
-    value (the default where ``name`` leaves it alone).
-
-    So applying a variant over a config that already has another one (a sweep entry) fully replaces it.
-    """
-    bundles = VARIANTS[key]
-    if name not in bundles:
-        raise unknown_name(key, name, list(bundles))
-    defaults = Config().flat()
-    touched = sorted({k for deltas in bundles.values() for k in deltas})
-    return {**{k: copy.deepcopy(defaults[k]) for k in touched}, **copy.deepcopy(bundles[name])}
-
-
-# Preset deltas from the defaults above (the defaults are the paper protocol: the study's images, architecture
-# and schedule). A preset's ``model.variant`` picks a MODEL_VARIANTS bundle; its other keys apply on top of it.
-PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {
-        "model.variant": "study",  # 256 x 144 camera images, official CVT scales and decoder, 50 epochs
-    },
-    "quick": {
-        "generate.frames_train": 3600,
-        "generate.frames_val": 300,
-        "generate.frames_test": 600,
-        "train.epochs": 4,
-        # a step budget (not wall-clock) keeps quick runs deterministic and resumable to equal metrics, and gives
-        # every model the same number of updates; 250 steps of batch 4 (about 6 min for the 4-camera CVT on 2 CPU
-        # cores) keep the six-model quick sweep, evaluation included, within 45 minutes
-        "train.max_steps": 250,
-        "loader.batch_size": 4,  # official CVT batch; twice the updates of 8 in the same CPU time
-        # lane positives weighted 3: after 250 steps a model cannot tell where the dashes of a broken line are (3 m
-        # paint, 6 m gap), so its lane posterior along a line is about the duty cycle, 1/3, and nothing crosses
-        # the study's fixed 0.5 threshold; weight 3 puts a 1/3 posterior above the loss's decision point (1/4)
-        "train.pos_weights": [1.0, 3.0, 1.0],
-        "model.variant": "fast",  # CPU-oriented CVT: 200 x 112 inside, stride-8 taps (docs/models.md)
-        # the study's BEV grid (192 x 192 at 0.2 m/px, lanes 2 px wide under the study labels): at 0.4 m/px the
-        # 0.4 m lane lines were 1-px dashes and no model learned them in 250 steps (docs/training.md)
-        "model.dim": 64,
-        "model.bev_query": 24,
-        "model.decoder_channels": [32, 16, 16],  # 24 -> 192 = the study's BEV grid
-        "model.unet_input_height": 128,
-        "model.unet_input_width": 128,
-    },
-    "smoke": {
-        "generate.train": "Town01:01-02",
-        "generate.val": "Town01:00",
-        "generate.test": "Town02:00-01",
-        "generate.frames_train": 16,
-        "generate.frames_val": 8,
-        "generate.frames_test": 8,
-        "generate.workers": 1,
-        "loader.train": "Town01:01-02",
-        "loader.test": "Town02:00-01",
-        "loader.batch_size": 4,
-        "loader.workers": 0,
-        "loader.image_height": 64,
-        "loader.image_width": 112,
-        "bev.height": 48,
-        "bev.width": 48,
-        "bev.resolution": 0.8,
-        "bev.ego_offset_px": 10,
-        "bev.trajectory_radius_px": 1,
-        "train.epochs": 1,
-        "train.max_steps": 4,
-        "model.dim": 32,
-        "model.heads": 2,
-        "model.bev_query": 12,
-        "model.cvt_refine_blocks": 1,
-        "model.decoder_channels": [16, 16],  # 12 -> 48 = the smoke BEV grid
-        "model.unet_input_height": 64,
-        "model.unet_input_width": 64,
-        "model.unet_decoder_channels": [64, 32, 16, 16, 8],
-    },
-}
-
-
-def _coerce(current: Any, value: Any, key: str) -> Any:
-    """Convert an override (often a CLI string) to the type of the field's current value."""
-    if not isinstance(value, str) or isinstance(current, str):
-        return value
-    try:
-        if isinstance(current, bool):
-            low = value.lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(value)
-        if isinstance(current, int):
-            return int(value)
-        if isinstance(current, float):
-            return float(value)
-        if isinstance(current, list):
-            parsed = json.loads(value) if value.strip().startswith("[") else [v for v in value.split(",") if v]
-            if current and isinstance(current[0], (int, float)):
-                parsed = [type(current[0])(v) for v in parsed]
-            return parsed
-    except ValueError as exc:
-        raise BevbenchError(f"cannot parse {value!r} as {type(current).__name__}", field=key) from exc
-    return value
-
-
-def _set_field(section: Any, name: str, value: Any, key: str) -> None:
-    if not hasattr(section, name) or name.startswith("_"):
-        valid = [f.name for f in dataclasses.fields(section)]
-        raise BevbenchError(f"unknown config key; valid keys here: {', '.join(valid)}", field=key)
-    setattr(section, name, _coerce(getattr(section, name), value, key))
-
-
-def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
-    """Set dotted keys (``"train.epochs": 3``) on a copy of ``cfg``; ``None`` values are ignored.
-
-    A ``model.variant`` key that changes the variant first applies the new variant's whole bundle
-    (:func:`variant_deltas`), then the other keys; naming the variant ``cfg`` already has changes nothing.
-    """
-    cfg = copy.deepcopy(cfg)
-    for vkey in VARIANTS:
-        section, _, name = vkey.partition(".")
-        if overrides.get(vkey) is not None and str(overrides[vkey]) != getattr(getattr(cfg, section), name):
-            overrides = {**variant_deltas(str(overrides[vkey]), vkey), **overrides}
-    for key, value in overrides.items():
-        if value is None:
-            continue
-        if key == "preset":
-            cfg.preset = value
-            continue
-        section_name, _, name = key.partition(".")
-        section = getattr(cfg, section_name, None)
-        if not name or section is None or not dataclasses.is_dataclass(section):
-            raise BevbenchError("unknown config key (expected section.key)", field=key)
-        _set_field(section, name, value, key)
-    cfg.bev.channels = validate_channels(cfg.bev.channels)
-    return cfg
-
-
 def resolve(preset: str = "paper", overrides: dict[str, Any] | None = None) -> Config:
     """The full config: defaults, then the variants' deltas (``model.variant``, ``generate.variant``), then the
     preset's other deltas, then ``overrides`` (dotted keys). Each variant is the one in ``overrides``, else the
@@ -552,60 +338,3 @@ def resolve(preset: str = "paper", overrides: dict[str, Any] | None = None) -> C
     cfg = apply_overrides(cfg, deltas)
     return apply_overrides(cfg, overrides)
 
-
-def parse_set_args(items: list[str] | None) -> dict[str, str]:
-    """``["train.lr=1e-3", ...]`` (the CLI's ``--set``) -> ``{"train.lr": "1e-3"}``."""
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise BevbenchError(f"--set expects key=value, got {item!r}", field="--set")
-        out[key.strip()] = value.strip()
-    return out
-
-
-def _route_tokens(spec: str, field: str):
-    """Yield (town, token) of a route list spec (``;`` or ``,`` separate items; ``Town:`` sets the town)."""
-    town = None
-    for token in [t.strip() for t in spec.replace(";", ",").split(",") if t.strip()]:
-        if ":" in token:
-            town, token = token.split(":", 1)
-            town, token = town.strip(), token.strip()
-        if town is None:
-            raise BevbenchError(f"route list {spec!r}: {token!r} has no town (expected Town:ids)", field=field)
-        yield town, token
-
-
-def _route_ids(spec: str, token: str, field: str) -> list[int]:
-    try:
-        if "-" in token:
-            a, b = token.split("-", 1)
-            return list(range(int(a), int(b) + 1))
-        return [int(token)]
-    except ValueError as exc:
-        raise BevbenchError(f"route list {spec!r}: bad route id {token!r} (ids, ranges a-b or 'all')", field=field) from exc
-
-
-def parse_route_list(spec: str, available: dict[str, list[int]] | None = None, field: str = "routes") -> list[tuple[str, int]]:
-    """``"Town01:01-09,Town02:00"`` -> ``[("Town01", 1), ..., ("Town02", 0)]``. ``;`` or ``,`` separate towns.
-    ``Town02:all`` is every route of that town in ``available`` (town -> route ids), in id order."""
-    out: list[tuple[str, int]] = []
-    for town, token in _route_tokens(spec, field):
-        if token.lower() == "all":
-            if available is None or town not in available:
-                raise BevbenchError(f"route list {spec!r}: {town}:all needs the town's routes (none known here)", field=field)
-            out.extend((town, i) for i in sorted(set(available[town])))
-        else:
-            out.extend((town, i) for i in _route_ids(spec, token, field))
-    return out
-
-
-def route_list_towns(spec: str, field: str = "routes") -> dict[str, list[int] | None]:
-    """The towns a route list names and their route ids (None where it says ``all``)."""
-    out: dict[str, list[int] | None] = {}
-    for town, token in _route_tokens(spec, field):
-        if token.lower() == "all" or out.get(town, []) is None:
-            out[town] = None
-        else:
-            out.setdefault(town, []).extend(_route_ids(spec, token, field))
-    return out

@@ -1,0 +1,130 @@
+"""Named presets and variants of :mod:`bevbench.config`: the study's sweep grid, the model and data variants
+(bundles of dotted-key deltas from the defaults) and the presets (``paper``, ``quick``, ``smoke``).
+
+Plain data plus :func:`variant_deltas`; :func:`bevbench.config.resolve` applies them. Everything here is
+re-exported by :mod:`bevbench.config` (import it from there).
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from bevbench.errors import unknown_name
+
+#: The study's grid (``bevbench sweep``): CVT {3, 4 cameras} x {focal, L1} and UNet 4 cameras x {focal, L1}.
+STUDY_GRID: list[dict[str, Any]] = [
+    {"model": "cvt", "cameras": 3, "loss": "focal"},
+    {"model": "cvt", "cameras": 3, "loss": "l1"},
+    {"model": "cvt", "cameras": 4, "loss": "focal"},
+    {"model": "cvt", "cameras": 4, "loss": "l1"},
+    {"model": "unet", "cameras": 4, "loss": "focal"},
+    {"model": "unet", "cameras": 4, "loss": "l1"},
+]
+
+
+#: The config key naming a model variant.
+VARIANT_KEY = "model.variant"
+#: Named model variants: bundles of dotted-key deltas from the defaults (docs/models.md has what each costs and
+#: saves). ``study`` is the study / official CVT (the defaults); ``fast`` the CPU-oriented choices. Both affect
+#: the CVT only (the UNet resizes its input to ``model.unet_input_*`` whatever the variant).
+MODEL_VARIANTS: dict[str, dict[str, Any]] = {
+    "study": {},
+    "fast": {
+        "model.cvt_image_height": 112,  # the CVT resizes the 256 x 144 camera images to 200 x 112 (same aspect)
+        "model.cvt_image_width": 200,
+        "model.cvt_taps": [3, 4],  # stride 8 / 56 ch instead of the official stride 4 / 32 ch (4x fewer keys)
+        "model.decoder_channels": [64, 32, 16],  # instead of the official 128-128-64 (the 192 x 192 stage)
+    },
+}
+#: The config key naming a data variant.
+DATA_VARIANT_KEY = "generate.variant"
+#: Named data variants (docs/dataset.md): ``study`` = the study's empty towns and its three BEV channels (the
+#: defaults); ``traffic`` = moving vehicles and pedestrians, and their footprints as two more BEV channels.
+DATA_VARIANTS: dict[str, dict[str, Any]] = {
+    "study": {},
+    "traffic": {
+        "generate.vehicles_per_km": 20.0,
+        "generate.pedestrians_per_km": 20.0,
+        "bev.channels": ["road", "lane", "route", "vehicle", "pedestrian"],
+    },
+}
+#: Every variant key and its bundles, in the order resolve() applies them.
+VARIANTS: dict[str, dict[str, dict[str, Any]]] = {VARIANT_KEY: MODEL_VARIANTS, DATA_VARIANT_KEY: DATA_VARIANTS}
+
+
+def variant_deltas(name: str, key: str = VARIANT_KEY) -> dict[str, Any]:
+    """Every key any variant of ``key`` (``model.variant`` | ``generate.variant``) sets, at variant ``name``'s
+    value (the default where ``name`` leaves it alone).
+
+    So applying a variant over a config that already has another one (a sweep entry) fully replaces it.
+    """
+    bundles = VARIANTS[key]
+    if name not in bundles:
+        raise unknown_name(key, name, list(bundles))
+    from bevbench.config import Config  # the defaults; config.py imports this module
+
+    defaults = Config().flat()
+    touched = sorted({k for deltas in bundles.values() for k in deltas})
+    return {**{k: copy.deepcopy(defaults[k]) for k in touched}, **copy.deepcopy(bundles[name])}
+
+
+# Preset deltas from the defaults (bevbench/config.py; the defaults are the paper protocol: the study's images,
+# architecture and schedule). A preset's ``model.variant`` picks a MODEL_VARIANTS bundle; its other keys apply on top of it.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "model.variant": "study",  # 256 x 144 camera images, official CVT scales and decoder, 50 epochs
+    },
+    "quick": {
+        "generate.frames_train": 3600,
+        "generate.frames_val": 300,
+        "generate.frames_test": 600,
+        "train.epochs": 4,
+        # a step budget (not wall-clock) keeps quick runs deterministic and resumable to equal metrics, and gives
+        # every model the same number of updates; 250 steps of batch 4 (about 6 min for the 4-camera CVT on 2 CPU
+        # cores) keep the six-model quick sweep, evaluation included, within 45 minutes
+        "train.max_steps": 250,
+        "loader.batch_size": 4,  # official CVT batch; twice the updates of 8 in the same CPU time
+        # lane positives weighted 3: after 250 steps a model cannot tell where the dashes of a broken line are (3 m
+        # paint, 6 m gap), so its lane posterior along a line is about the duty cycle, 1/3, and nothing crosses
+        # the study's fixed 0.5 threshold; weight 3 puts a 1/3 posterior above the loss's decision point (1/4)
+        "train.pos_weights": [1.0, 3.0, 1.0],
+        "model.variant": "fast",  # CPU-oriented CVT: 200 x 112 inside, stride-8 taps (docs/models.md)
+        # the study's BEV grid (192 x 192 at 0.2 m/px, lanes 2 px wide under the study labels): at 0.4 m/px the
+        # 0.4 m lane lines were 1-px dashes and no model learned them in 250 steps (docs/training.md)
+        "model.dim": 64,
+        "model.bev_query": 24,
+        "model.decoder_channels": [32, 16, 16],  # 24 -> 192 = the study's BEV grid
+        "model.unet_input_height": 128,
+        "model.unet_input_width": 128,
+    },
+    "smoke": {
+        "generate.train": "Town01:01-02",
+        "generate.val": "Town01:00",
+        "generate.test": "Town02:00-01",
+        "generate.frames_train": 16,
+        "generate.frames_val": 8,
+        "generate.frames_test": 8,
+        "generate.workers": 1,
+        "loader.train": "Town01:01-02",
+        "loader.test": "Town02:00-01",
+        "loader.batch_size": 4,
+        "loader.workers": 0,
+        "loader.image_height": 64,
+        "loader.image_width": 112,
+        "bev.height": 48,
+        "bev.width": 48,
+        "bev.resolution": 0.8,
+        "bev.ego_offset_px": 10,
+        "bev.trajectory_radius_px": 1,
+        "train.epochs": 1,
+        "train.max_steps": 4,
+        "model.dim": 32,
+        "model.heads": 2,
+        "model.bev_query": 12,
+        "model.cvt_refine_blocks": 1,
+        "model.decoder_channels": [16, 16],  # 12 -> 48 = the smoke BEV grid
+        "model.unet_input_height": 64,
+        "model.unet_input_width": 64,
+        "model.unet_decoder_channels": [64, 32, 16, 16, 8],
+    },
+}
