@@ -26,204 +26,28 @@
   wrote; the parent writes them into the route's ``checksums.csv`` just before ``index.csv``. Frames a killed
   run left on disk (kept by the resume) are hashed from their files then, so the result is byte-identical. ``dataset.json`` (the plan, the rig, the config; no timestamps) is written first; a
   rerun into a folder made with other settings is an error.
+
+The plan is :mod:`bevbench.data.plan`, the towns / routes / renderers :mod:`bevbench.data.world`, the
+``dataset.json`` content and the summary :mod:`bevbench.data.manifest`; their names are re-exported here. This
+module renders: the workers run :func:`render_frames` (inheriting ``_WORLD`` through fork).
 """
 from __future__ import annotations
 
-import math
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bevbench.config import Config, parse_route_list, route_list_towns
-from bevbench.data.frames import (drive_for, dynamic_channels, frame_positions, frame_states, index_frame, route_traffic, split_drive_stats,
-                                  traffic_meta, traffic_on)
+from bevbench.config import Config
+from bevbench.data.frames import dynamic_channels, frame_positions, frame_states, index_frame, route_traffic, traffic_on  # noqa: F401
+from bevbench.data.manifest import SOURCE, _jsonable, dataset_summary, manifest_meta  # noqa: F401
+from bevbench.data.plan import SPLITS, RoutePlan, allocate_frames, plan_dataset, split_routes  # noqa: F401
+from bevbench.data.world import World, build_world, routes_file_list  # noqa: F401
 from bevbench.errors import BevbenchError
 
-SPLITS = ("train", "val", "test")
 CHUNK_FRAMES = 16  # frames per worker task
-SOURCE = "bevbench-renderer"
-
-
-# ----------------------------------------------------------------------------------------------- plan
-def allocate_frames(lengths: list[float], total: int, cap: int = 0) -> list[int]:
-    """Split ``total`` frames over routes in proportion to their ``lengths`` (metres), exactly, by largest
-    remainder (ties to the earlier route); ``cap`` > 0 limits each route (the total is then smaller)."""
-    if total < 0:
-        raise BevbenchError(f"frame count must be >= 0, got {total}", field="generate.frames")
-    lengths = [float(x) for x in lengths]
-    if not lengths:
-        return []
-    if any(not (x > 0) for x in lengths):
-        raise BevbenchError("every route needs a positive length", field="routes")
-    tot = sum(lengths)
-    exact = [total * x / tot for x in lengths]
-    counts = [int(math.floor(e)) for e in exact]
-    rest = total - sum(counts)
-    order = sorted(range(len(lengths)), key=lambda i: (-(exact[i] - counts[i]), i))
-    for i in order[:rest]:
-        counts[i] += 1
-    if cap > 0:
-        counts = [min(c, cap) for c in counts]
-    return counts
-
-
-@dataclass
-class RoutePlan:
-    """One route of the dataset: its split, how many frames, at which spacing (metres)."""
-
-    split: str
-    town: str
-    route_id: int
-    length_m: float
-    frames: int
-
-    @property
-    def spacing_m(self) -> float:
-        return self.length_m / self.frames if self.frames else 0.0
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"town": self.town, "route": self.route_id, "length_m": round(self.length_m, 3), "frames": self.frames,
-                "spacing_m": round(self.spacing_m, 4)}
-
-
-def split_routes(cfg: Config, available: dict[str, list[int]] | None = None) -> dict[str, list[tuple[str, int]]]:
-    """``{split: [(town, route id), ...]}`` from ``generate.train/val/test``; a route in two splits is an error.
-    ``available`` (town -> route ids) expands ``Town:all``."""
-    out: dict[str, list[tuple[str, int]]] = {}
-    seen: dict[tuple[str, int], str] = {}
-    for split in SPLITS:
-        spec = getattr(cfg.generate, split)
-        routes = parse_route_list(spec, available, field=f"generate.{split}") if spec.strip() else []
-        for key in routes:
-            if key in seen:
-                raise BevbenchError(f"{key[0]} route {key[1]:02d} is in both {seen[key]} and {split}", field=f"generate.{split}")
-            seen[key] = split
-        out[split] = routes
-    return out
-
-
-def plan_dataset(cfg: Config, routes: dict[tuple[str, int], Any]) -> list[RoutePlan]:
-    """The frame plan of every split (see module docstring). ``routes`` maps (town, id) -> Route."""
-    plans: list[RoutePlan] = []
-    available: dict[str, list[int]] = {}
-    for town, rid in routes:
-        available.setdefault(town, []).append(int(rid))
-    for split, keys in split_routes(cfg, available).items():
-        if not keys:
-            continue
-        total = int(getattr(cfg.generate, f"frames_{split}"))
-        lengths = [routes[k].length_m for k in keys]
-        counts = allocate_frames(lengths, total, int(cfg.generate.max_frames_per_route))
-        plans.extend(RoutePlan(split, t, i, float(L), int(n)) for (t, i), L, n in zip(keys, lengths, counts))
-    return plans
-
-
-# ----------------------------------------------------------------------------------------------- world
-@dataclass
-class World:
-    """Towns, routes and per-town renderer / BEV targets (built once in the parent, shared with workers)."""
-
-    cfg: Config
-    towns: dict[str, Any] = field(default_factory=dict)
-    routes: dict[tuple[str, int], Any] = field(default_factory=dict)
-    renderers: dict[str, Any] = field(default_factory=dict)
-    targets: dict[str, Any] = field(default_factory=dict)
-    #: per (town, route): parked vehicles hidden on that route because they would block it (bool per scene object)
-    hidden: dict[tuple[str, int], Any] = field(default_factory=dict)
-    #: per (town, route): the driven route (generate.driver=study; None on rails)
-    drives: dict[tuple[str, int], Any] = field(default_factory=dict)
-    #: per (town, route): the frame states of the plan (bevbench.data.frames.frame_states), set before rendering
-    states: dict[tuple[str, int], dict[str, np.ndarray]] = field(default_factory=dict)
-    #: per (town, route): the traffic's lane graph (corridor, lanes shifted past the parked cars kept); traffic on only
-    traffic_graphs: dict[tuple[str, int], Any] = field(default_factory=dict)
-
-
-def routes_file_list(routes_file) -> list[Path]:
-    """``--routes`` as a list of paths (None, one path, or several)."""
-    if routes_file is None:
-        return []
-    items = [routes_file] if isinstance(routes_file, (str, Path)) else list(routes_file)
-    return [Path(p) for p in items]
-
-
-def build_world(cfg: Config, *, xodr_dir: str | Path | None = None, routes_file=None,
-                texture_cache: str | Path | None = "default", log=None) -> World:
-    """Load the towns and routes the splits name, drive each route (``generate.driver``), and build a renderer
-    and BEV targets per town. ``routes_file``: None (embedded routes), one leaderboard XML or several."""
-    from bevbench.geometry import BevGrid
-    from bevbench.render.conditions import parse_force_weather
-    from bevbench.render.materials import default_cache_dir
-    from bevbench.render.renderer import Renderer
-    from bevbench.render.rig import build_rig
-    from bevbench.towns import BevTargets, load_routes, load_town
-
-    parse_force_weather(cfg.generate.force_weather)  # a bad assignment fails here, before any worker starts
-    if texture_cache == "default":
-        texture_cache = default_cache_dir()
-    files = routes_file_list(routes_file)
-    for f in files:
-        if not f.is_file():
-            raise BevbenchError("routes file not found", path=f, field="--routes")
-    if xodr_dir is not None and not Path(xodr_dir).is_dir():
-        raise BevbenchError("not a folder", path=xodr_dir, field="--xodr-dir")
-    rig = build_rig(cfg.rig, source="config rig")
-    bev = cfg.bev
-    grid = BevGrid(bev.height, bev.width, bev.resolution, bev.ego_offset_px)
-    world = World(cfg)
-    by_town: dict[str, list[int] | None] = {}  # None: every route of the town
-    for split in SPLITS:
-        for town, ids in route_list_towns(getattr(cfg.generate, split), field=f"generate.{split}").items():
-            if ids is None or by_town.get(town, []) is None:
-                by_town[town] = None
-            else:
-                by_town.setdefault(town, []).extend(ids)
-    for name, ids in by_town.items():
-        t0 = time.perf_counter()
-        xodr = None
-        if xodr_dir is not None:
-            xodr = Path(xodr_dir) / f"{name}.xodr"
-            if not xodr.is_file():
-                raise BevbenchError(f"no OpenDRIVE file for town {name!r}", path=xodr, field="--xodr-dir")
-        town = load_town(name, xodr=xodr, cfg=cfg.town)
-        for route in load_routes(town, files or None, None if ids is None else sorted(set(ids))):
-            world.routes[(name, int(route.route_id))] = route
-            world.drives[(name, int(route.route_id))] = drive_for(cfg, route)
-        town.carla_map = None  # not picklable and not needed past routing
-        world.towns[name] = town
-        renderer = Renderer(town, rig, parked_vehicles=cfg.generate.parked_vehicles, texture_cache=texture_cache)
-        world.renderers[name] = renderer
-        for (tname, rid), route in world.routes.items():
-            if tname == name:  # decided once per route: no parked car within ROUTE_CLEARANCE_M of its dense path
-                world.hidden[(tname, rid)] = renderer.route_hidden(route.xy)
-                if float(cfg.generate.vehicles_per_km) > 0:
-                    _plan_traffic(world, renderer, town, (tname, rid), route)
-        world.targets[name] = BevTargets(town, grid, bev)
-        if log:
-            n_hidden = sum(int(m.sum()) for (tn, _), m in world.hidden.items() if tn == name)
-            n_routes = sum(1 for tn, _ in world.routes if tn == name)
-            log(f"{name}: {n_routes} routes ({cfg.generate.driver} driver), {len(town.scene)} scene objects ({n_hidden} parked-vehicle placements hidden "
-                f"on the routes they would block), ready in {time.perf_counter() - t0:.1f} s")
-    return world
-
-
-def _plan_traffic(world: World, renderer, town, key: tuple[str, int], route) -> None:
-    """The route's traffic lane graph; the parked vehicles moving traffic cannot pass are hidden on that route
-    too (the others stay: the lanes are shifted past them, :func:`bevbench.towns.lane_graph.parked_offsets`)."""
-    from bevbench.towns.traffic import TrafficParams, traffic_graph
-
-    hidden = world.hidden[key]
-    idx = [i for i, o in enumerate(renderer.scene) if o.kind == "vehicle" and not hidden[i]] if renderer.parked_vehicles else []
-    parked = [np.asarray(renderer.scene[i].footprint, np.float64).reshape(-1, 2) for i in idx]
-    graph, hide = traffic_graph(town, route.xy, TrafficParams.from_config(world.cfg.generate), parked)
-    if len(idx):
-        hidden = hidden.copy()
-        hidden[np.asarray(idx)[hide]] = True
-        world.hidden[key] = hidden
-    world.traffic_graphs[key] = graph
 
 
 # ----------------------------------------------------------------------------------------------- frames
@@ -314,60 +138,6 @@ def _clean_temp(folder: Path) -> int:
             p.unlink(missing_ok=True)
             n += 1
     return n
-
-
-def manifest_meta(cfg: Config, plans: list[RoutePlan], rig_cal: dict[str, Any], *, xodr_dir=None, routes_file=None,
-                  states: dict | None = None) -> dict[str, Any]:
-    """The deterministic content of ``dataset.json`` (no timestamps, no absolute paths). ``states`` (the frame
-    states per route) adds the driven ego's offset / heading statistics per split."""
-    splits: dict[str, Any] = {}
-    for p in plans:
-        s = splits.setdefault(p.split, {"frames": 0, "routes": []})
-        s["frames"] += p.frames
-        s["routes"].append(p.to_dict())
-    extra: dict[str, Any] = {}
-    if len(cfg.bev.channels) > 3:
-        from bevbench.data.format import bev_channels_meta
-
-        extra.update(bev_channels_meta(cfg.bev.channels))
-    if traffic_meta(cfg) is not None:
-        extra["traffic"] = traffic_meta(cfg)
-    return extra | {
-        "source": SOURCE,
-        "towns_source": "opendrive-files" if xodr_dir else "procedural",
-        "routes_source": ", ".join(p.name for p in routes_file_list(routes_file)) or "embedded",
-        "seed": int(cfg.generate.seed),
-        "cameras": list(rig_cal),
-        "rig": rig_cal,
-        "bev": {"height": cfg.bev.height, "width": cfg.bev.width, "resolution": cfg.bev.resolution, "ego_offset_px": cfg.bev.ego_offset_px,
-                "channels": list(cfg.bev.channels), "labels": cfg.bev.labels},
-        "driver": {"name": cfg.generate.driver, "tick_s": cfg.generate.tick_s,
-                   "stats": split_drive_stats(plans, states) if states else {}},
-        "image_format": {"type": "jpeg", "quality": int(cfg.generate.jpeg_quality)},
-        "splits": splits,
-        "config": {"preset": cfg.preset, "generate": cfg.to_dict()["generate"] | {"workers": None}, "drive": cfg.to_dict()["drive"],
-                   "bev": cfg.to_dict()["bev"],
-                   "town": cfg.to_dict()["town"], "rig": cfg.to_dict()["rig"]},
-    }
-
-
-def dataset_summary(root: str | Path, plans: list[RoutePlan]) -> dict[str, dict[str, int]]:
-    """Per split: frames, images, files and bytes actually on disk (the final summary, like the paper's list)."""
-    from bevbench.data import format as fmt
-
-    out: dict[str, dict[str, int]] = {}
-    for p in plans:
-        s = out.setdefault(p.split, {"routes": 0, "frames": 0, "images": 0, "files": 0, "bytes": 0})
-        rdir = fmt.route_dir(root, p.town, p.route_id)
-        s["routes"] += 1
-        s["frames"] += p.frames
-        for f in rdir.rglob("*"):
-            if f.is_file() and not f.name.startswith("."):
-                s["files"] += 1
-                s["bytes"] += f.stat().st_size
-                if f.suffix == ".jpg":
-                    s["images"] += 1
-    return out
 
 
 def generate_dataset(
@@ -502,12 +272,6 @@ def generate_dataset(
 def _clean_temp_root(out: Path) -> None:
     for p in out.glob(".*.tmp"):
         p.unlink(missing_ok=True)
-
-
-def _jsonable(obj: Any) -> Any:
-    import json
-
-    return json.loads(json.dumps(obj, sort_keys=True))
 
 
 def _run(tasks: list, workers: int):
