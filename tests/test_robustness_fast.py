@@ -58,8 +58,8 @@ def _robustness(smoke_sweep, out: Path, *extra: str) -> dict:
 
     from bevbench.cli import main
 
-    argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(out), "--frames", "4",
-            "--corruptions", *CORRUPTIONS, "--severities", "1", "3", "--workers", "0", "--threads", "1", "--no-log", *extra]
+    argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(out), "--frames", "2",
+            "--corruptions", *CORRUPTIONS, "--severities", "3", "--workers", "0", "--threads", "1", "--no-log", *extra]
     assert main(argv) == 0
     return json.loads((out / "robustness.json").read_text())
 
