@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 
 import numpy as np
 import pandas as pd
@@ -190,7 +191,11 @@ def test_build_report_on_fake_sweep(fake, tiny_models, tmp_path):
     from bevbench.report.build import build_report
 
     out = tmp_path / "rep"
-    res = build_report("Town02", out=out, data_dir=fake["data"], tracking_uri=fake["uri"], frame=3, route=1, speed_frames=2)
+    (tmp_path / "tempdir").mkdir()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tempfile, "tempdir", str(tmp_path / "tempdir"))
+        res = build_report("Town02", out=out, data_dir=fake["data"], tracking_uri=fake["uri"], frame=3, route=1, speed_frames=2)
+    assert sorted(p.name for p in (tmp_path / "tempdir").iterdir()) == []  # downloaded tables and checkpoints removed
     names = {p.name for p in res.files}
     for f in ("iou.md", "iou.tex", "iou.csv", "frame.md", "frame.tex", "frame.csv", "segments.md", "segments.csv", "efficiency.md",
               "inference_grid.png", "loss_curves.png", "route_iou.png", "segment_iou.png", "speed_accuracy.png", "summary.md", "report.md", "report.json"):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 
 import mlflow
 import pandas as pd
@@ -20,7 +21,11 @@ def robust(smoke_sweep, tmp_path_factory):
     out = tmp_path_factory.mktemp("robust") / "Town02"
     argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(out), "--frames", "6",
             "--corruptions", *CORRUPTIONS, "--severities", "1", "3", "--workers", "1", "--threads", "1"]
-    assert main(argv) == 0
+    tmp = tmp_path_factory.mktemp("tempdir")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tempfile, "tempdir", str(tmp))
+        assert main(argv) == 0
+    assert sorted(p.name for p in tmp.iterdir()) == []  # downloaded checkpoints are removed once loaded
     return out
 
 

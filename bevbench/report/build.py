@@ -166,7 +166,8 @@ def build_report(
     out_dir = Path(out) if out else Path("reports") / sweep.parent_id / town
     out_dir.mkdir(parents=True, exist_ok=True)
     result = ReportResult(out_dir=out_dir, sweep=sweep, town=town)
-    cache = Path(tempfile.mkdtemp(prefix="bevbench-report-"))
+    tmp = tempfile.TemporaryDirectory(prefix="bevbench-report-")  # downloaded tables and checkpoints; removed at the end
+    cache = Path(tmp.name)
     steps = ["tables", "loss curves", "per-frame", "thresholds", "models", "figures", "report"]
 
     from rich.progress import Progress
@@ -272,4 +273,5 @@ def build_report(
 
     if log_to_mlflow:
         sweep.client().log_artifacts(sweep.parent_id, str(out_dir), artifact_path=f"report/{town}")
+    tmp.cleanup()
     return result

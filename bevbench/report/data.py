@@ -6,6 +6,7 @@ A sweep is a parent run tagged ``bevbench.sweep=1`` with one nested child per (m
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -160,12 +161,12 @@ def metric_history(sweep: Sweep, run_id: str, key: str) -> pd.DataFrame:
     return df.drop(columns="timestamp")
 
 
-def download_artifact(sweep: Sweep, run_id: str, path: str, dst: str | Path | None = None) -> Path | None:
-    """Download one artifact of a run into ``dst`` (default: a temp folder); None when the run lacks it."""
+def download_artifact(sweep: Sweep, run_id: str, path: str, dst: str | Path) -> Path | None:
+    """Download one artifact of a run into the folder ``dst`` (the caller owns it); None when the run lacks it."""
     import mlflow
     from mlflow.exceptions import MlflowException
 
-    dst = Path(dst or tempfile.mkdtemp(prefix="bevbench-report-"))
+    dst = Path(dst)
     dst.mkdir(parents=True, exist_ok=True)
     try:
         local = mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=path, dst_path=str(dst), tracking_uri=sweep.uri)
@@ -174,22 +175,31 @@ def download_artifact(sweep: Sweep, run_id: str, path: str, dst: str | Path | No
     return Path(local) if Path(local).exists() else None
 
 
+def _read_child_table(sweep: Sweep, run_id: str, artifact: str, read, dst: Path) -> pd.DataFrame | None:
+    """One child's table ``artifact`` read with ``read`` (None when the run lacks it)."""
+    local = download_artifact(sweep, run_id, artifact, dst)
+    if local is None:
+        return None
+    try:
+        return read(local)
+    except (ValueError, OSError) as exc:
+        raise BevbenchError(f"unreadable table ({exc})", path=f"runs:/{run_id}/{artifact}") from exc
+
+
 def _stacked(sweep: Sweep, artifact: str, columns: tuple[str, ...], read, cache_dir: str | Path | None) -> pd.DataFrame:
     """Every child's table ``artifact`` (read with ``read``), stacked, with ``label``, ``model``, ``seed``,
     ``run_id`` added; children without it are left out; a table lacking ``columns`` is a :class:`BevbenchError`."""
     frames = []
-    for _, row in sweep.runs.iterrows():
-        local = download_artifact(sweep, row["run_id"], artifact, Path(cache_dir or tempfile.mkdtemp()) / row["run_id"])
-        if local is None:
-            continue
-        try:
-            df = read(local)
-        except (ValueError, OSError) as exc:
-            raise BevbenchError(f"unreadable table ({exc})", path=f"runs:/{row['run_id']}/{artifact}") from exc
-        missing = [c for c in columns if c not in df.columns]
-        if missing:
-            raise BevbenchError(f"table lacks columns {missing}", path=f"runs:/{row['run_id']}/{artifact}")
-        frames.append(df.assign(label=row["label"], model=row["model"], seed=row["seed"], run_id=row["run_id"]))
+    with contextlib.ExitStack() as stack:  # no cache_dir: one temp folder, removed once the tables are read
+        root = Path(cache_dir) if cache_dir else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bevbench-report-")))
+        for _, row in sweep.runs.iterrows():
+            df = _read_child_table(sweep, row["run_id"], artifact, read, root / row["run_id"])
+            if df is None:
+                continue
+            missing = [c for c in columns if c not in df.columns]
+            if missing:
+                raise BevbenchError(f"table lacks columns {missing}", path=f"runs:/{row['run_id']}/{artifact}")
+            frames.append(df.assign(label=row["label"], model=row["model"], seed=row["seed"], run_id=row["run_id"]))
     if not frames:
         return pd.DataFrame(columns=[*columns, "label", "model", "seed", "run_id"])
     return pd.concat(frames, ignore_index=True)
@@ -221,10 +231,12 @@ def run_config(sweep: Sweep, run_id: str):
     """The resolved :class:`bevbench.config.Config` of a child (its ``config.json`` artifact)."""
     from bevbench.config import Config
 
-    local = download_artifact(sweep, run_id, "config.json")
-    if local is None:
-        raise BevbenchError("run has no config.json artifact", path=f"runs:/{run_id}", field="config.json")
+    with tempfile.TemporaryDirectory(prefix="bevbench-report-") as tmp:
+        local = download_artifact(sweep, run_id, "config.json", tmp)
+        if local is None:
+            raise BevbenchError("run has no config.json artifact", path=f"runs:/{run_id}", field="config.json")
+        text = local.read_text()
     try:
-        return Config.from_dict(json.loads(local.read_text()))
+        return Config.from_dict(json.loads(text))
     except json.JSONDecodeError as exc:
         raise BevbenchError(f"malformed JSON ({exc})", path=f"runs:/{run_id}/config.json") from exc

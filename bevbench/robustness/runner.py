@@ -466,7 +466,8 @@ def run_robustness(
         raise BevbenchError("no dataset folder given or recorded on the sweep", field="--data")
     routes_for(data, town)  # an unknown town fails before the models are loaded
     notes: list[str] = []
-    models = load_models(sweep, Path(tempfile.mkdtemp(prefix="bevbench-robust-")), notes)
+    with tempfile.TemporaryDirectory(prefix="bevbench-robust-") as tmp:  # checkpoints: loaded into memory, then removed
+        models = load_models(sweep, Path(tmp), notes)
     load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
     kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision)
     if devices > 1 and len(models) > 1:
