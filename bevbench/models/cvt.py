@@ -270,6 +270,15 @@ class CrossViewTransformer(nn.Module):
         self.decoder = nn.Sequential(*blocks)
         self.head = nn.Sequential(conv_bn_relu(ch, ch), nn.Conv2d(ch, out_channels, 1))
 
+    def encode_images(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Camera images x [M,3,H,W] -> backbone features [M,C_s,H_s,W_s] per scale: resized to ``input_hw``
+        first when set. Each image is encoded on its own (the robustness feature cache relies on it)."""
+        if self.input_hw is not None and self.input_hw != tuple(x.shape[-2:]):
+            x = F.interpolate(x, size=self.input_hw, mode="bilinear", align_corners=False, antialias=True)  # [M,3,H',W']
+        if self.backbone.model.conv_stem.weight.is_contiguous(memory_format=torch.channels_last):
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.backbone(x)  # list of [M,C_s,H_s,W_s]
+
     def forward(self, batch: dict) -> torch.Tensor:
         """batch: images [B,N,3,H,W], intrinsics [B,N,3,3], extrinsics [B,N,4,4], trajectory [B,1,h,w].
 
@@ -280,12 +289,7 @@ class CrossViewTransformer(nn.Module):
         K = batch["intrinsics"].to(torch.float32)  # pixels of the H x W images
         E = batch["extrinsics"].to(torch.float32)
         traj = batch["trajectory"].to(images.dtype)  # [B,1,h,w]
-        x = images.flatten(0, 1)  # [B*N,3,H,W]
-        if self.input_hw is not None and self.input_hw != (H, W):
-            x = F.interpolate(x, size=self.input_hw, mode="bilinear", align_corners=False, antialias=True)  # [B*N,3,H',W']
-        if self.backbone.model.conv_stem.weight.is_contiguous(memory_format=torch.channels_last):
-            x = x.contiguous(memory_format=torch.channels_last)
-        feats = self.backbone(x)  # list of [B*N,C_s,H_s,W_s]
+        feats = self.encode_images(images.flatten(0, 1))  # list of [B*N,C_s,H_s,W_s]
         tf = self.traj_encoder(traj)  # [B,D,qh,qw]
         q = self.query.expand(B, -1, -1, -1)  # [B,D,qh,qw]
         pseudo = None

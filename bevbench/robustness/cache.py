@@ -1,14 +1,13 @@
-"""A content-addressed cache of per-image backbone features, so that a model is not re-run on images it has
-already seen.
+"""A content-addressed cache of per-image features, so that a model is not re-run on images it has already seen.
 
 Sensor failures and calibration errors leave most camera images of a frame unchanged (a crash blacks one
-camera, a yaw error changes only E), and every black image is the same. For a network that runs its backbone
-on each camera image separately (the CVT: ``backbone(images.flatten(0, 1))``), :class:`FeatureCache` wraps
-that backbone: each image of the batch is hashed (SHA-1 of its bytes), the features of images already
-seen are reused, and only the new ones go through the backbone, in one batch. The result is the same as
-running the backbone on every image (BatchNorm is in eval mode, so each image's features depend only on that
-image; the test compares both to float tolerance). The UNet stacks all cameras into one input and gets no
-cache.
+camera, a yaw error changes only E), and every black image is the same. For a network that encodes each camera
+image separately (the CVT: ``encode_images(images.flatten(0, 1))``, i.e. the optional resize to the model's
+input size and the backbone), :class:`FeatureCache` wraps that step: each image of the batch is hashed (SHA-1
+of its bytes, before the resize), the features of images already seen are reused, and only the new ones are
+resized and go through the backbone, in one batch. The result is the same as encoding every image (BatchNorm
+is in eval mode and the resize is per image, so each image's features depend only on that image; the test
+compares both to float tolerance). The UNet stacks all cameras into one input and gets no cache.
 """
 from __future__ import annotations
 
@@ -32,39 +31,25 @@ def image_key(x: torch.Tensor) -> bytes:
     return h.digest()
 
 
-class FeatureCache(nn.Module):
-    """Wraps a backbone ``[M,3,H,W] -> list of [M,C_i,H_i,W_i]``; reuses features of images seen before.
+class FeatureCache:
+    """Wraps an image encoder ``[M,3,H,W] -> list of [M,C_i,H_i,W_i]``; reuses features of images seen before.
 
     ``enabled`` switches the cache on (off: a plain call). At most ``max_entries`` images are kept (least
-    recently used dropped). ``hits`` / ``misses`` count images. Attributes the wrapped network reads from its
-    backbone (``model``, ``channels``, ``reductions``) are passed through.
+    recently used dropped). ``hits`` / ``misses`` count images.
     """
 
-    def __init__(self, backbone: nn.Module, max_entries: int = 512):
-        super().__init__()
-        self.inner = backbone
+    def __init__(self, encode, max_entries: int = 512):
+        self.inner = encode
         self.max_entries = int(max_entries)
         self.enabled = False
         self.hits = 0
         self.misses = 0
         self._store: OrderedDict[bytes, tuple[torch.Tensor, ...]] = OrderedDict()
 
-    @property
-    def model(self) -> nn.Module:
-        return self.inner.model
-
-    @property
-    def channels(self) -> list[int]:
-        return self.inner.channels
-
-    @property
-    def reductions(self) -> list[int]:
-        return self.inner.reductions
-
     def clear(self) -> None:
         self._store.clear()
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def __call__(self, x: torch.Tensor) -> list[torch.Tensor]:
         if not self.enabled or x.device.type != "cpu":
             return self.inner(x)
         keys = [image_key(x[i]) for i in range(x.shape[0])]
@@ -91,14 +76,16 @@ class FeatureCache(nn.Module):
 
 
 def attach(net: nn.Module, max_entries: int = 512) -> FeatureCache | None:
-    """Wrap ``net.backbone`` in a :class:`FeatureCache` when the network runs it per camera image (the CVT);
-    returns the cache, or None for networks without a per-image backbone (the UNet)."""
+    """Wrap ``net.encode_images`` in a :class:`FeatureCache` when the network encodes each camera image on its
+    own (the CVT); returns the cache, or None for networks without a per-image encoder (the UNet). The network's
+    modules and state dict are unchanged (the cache is an instance attribute shadowing the method)."""
     from bevbench.models.cvt import CrossViewTransformer
 
     if not isinstance(net, CrossViewTransformer):
         return None
-    if isinstance(net.backbone, FeatureCache):
-        return net.backbone
-    cache = FeatureCache(net.backbone, max_entries)
-    net.backbone = cache
+    current = net.__dict__.get("encode_images")
+    if isinstance(current, FeatureCache):
+        return current
+    cache = FeatureCache(net.encode_images, max_entries)
+    net.encode_images = cache
     return cache
