@@ -19,9 +19,9 @@ from bevbench.training.module import BevModule
 CAMS = ["left", "front", "right", "rear"]
 
 
-def _model(name: str) -> LoadedModel:
+def _model(name: str, **overrides) -> LoadedModel:
     torch.manual_seed(0)
-    cfg = resolve("smoke", {"model.name": name, "loader.cameras": 4})
+    cfg = resolve("smoke", {"model.name": name, "loader.cameras": 4, **overrides})
     module = BevModule(cfg.to_dict()).eval()
     return LoadedModel(f"{name}-l1-4cam", "run", module, list(CAMS), 0.5, index=[0, 1, 2, 3])
 
@@ -72,8 +72,11 @@ def test_unet_camera_removed_is_not_applicable_and_calibration_cannot_reach_it(b
     assert torch.equal(a, b)
 
 
-def test_feature_cache_gives_the_same_output_and_reuses_features(batch, one_torch_thread):
-    m = _model("cvt")
+@pytest.mark.parametrize("resize", [False, True], ids=["no-resize", "resize"])
+def test_feature_cache_gives_the_same_output_and_reuses_features(batch, one_torch_thread, resize):
+    # resize: the CVT resizes its images first (the fast variant); the cache keys on the images before it
+    m = _model("cvt", **({"model.cvt_image_height": 48, "model.cvt_image_width": 88} if resize else {}))
+    assert (m.module.net.input_hw is not None) == resize
     with torch.inference_mode():
         plain = [m.module(apply_instance(batch, CAMS, inst)) for inst in
                  (cat.CLEAN, cat.Instance("camera-crash", 1, ("front",)), cat.Instance("extrinsic-yaw", 2))]
