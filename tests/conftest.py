@@ -51,34 +51,3 @@ def smoke_sweep(tmp_path_factory) -> dict:
     parents = client.search_runs(exps, "tags.`bevbench.sweep` = '1'")
     assert len(parents) == 1
     return {"data": data, "uri": uri, "runs": runs, "parent": parents[0].info.run_id}
-
-
-@pytest.fixture(scope="session")
-def vehicle_sweep(tmp_path_factory) -> dict:
-    """A smoke sweep on a 5-channel synthetic dataset (Town01 routes 00-02, 4 frames each) whose grid has a study
-    UNet (3 channels) and one whose ``bev.channels`` adds ``vehicle``; 2 steps each, evaluated on route 00.
-    Shared by the channel tests (test_channels_e2e, test_robustness_channels).
-
-    Returns {"data": dataset dir, "uri": sqlite tracking URI, "root": its folder}.
-    """
-    import copy
-    import json
-
-    from bevbench.cli import main
-    from bevbench.config import resolve
-    from bevbench.data.synthetic import write_synthetic_dataset
-
-    grid = [{"model": "unet", "cameras": 4, "loss": "l1"},
-            {"model": "unet", "cameras": 4, "loss": "l1", "name": "unet-l1-4cam-vehicle", "bev.channels": ["road", "lane", "route", "vehicle"]}]
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    root = tmp_path_factory.mktemp("channels_sweep")
-    bev = copy.deepcopy(resolve("smoke").bev)
-    bev.channels = ["road", "lane", "route", "vehicle", "pedestrian"]
-    data = write_synthetic_dataset(root / "data", [("Town01", 0), ("Town01", 1), ("Town01", 2)], 4, bev=bev)
-    uri = f"sqlite:///{root / 'mlflow.db'}"
-    argv = ["sweep", "--preset", "smoke", "--data", str(data), "--tracking-uri", uri, "--runs-dir", str(root / "runs"),
-            "--accelerator", "cpu", "--devices", "1",
-            "--set", "train.max_steps=2", "train.log_images=true", "train.figure_frames=1", "loader.train=Town01:01-02",
-            f"sweep.grid={json.dumps(grid)}", 'sweep.evaluate=["Town01=@val"]']
-    assert main(argv) == 0
-    return {"data": data, "uri": uri, "root": root}

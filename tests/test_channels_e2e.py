@@ -2,17 +2,43 @@
 study entry (3 channels) and an entry whose ``bev.channels`` adds ``vehicle``; the vehicle child logs
 ``{split}/iou_vehicle``, its per-frame table carries the column, and the report shows a Vehicle column.
 
-Two UNet children of 2 steps each (the cheapest real models on 2 CPU cores), evaluated on one split: the
-session fixture ``vehicle_sweep`` (tests/conftest.py), shared with test_robustness_channels.
+Two UNet children of 2 steps each (the cheapest real models on 2 CPU cores), evaluated on one split.
 """
 from __future__ import annotations
 
+import copy
 import json
 
 import pandas as pd
 import pytest
 
 from bevbench.config import resolve
+from bevbench.data.synthetic import write_synthetic_dataset
+
+ALL = ["road", "lane", "route", "vehicle", "pedestrian"]
+GRID = [{"model": "unet", "cameras": 4, "loss": "l1"},
+        {"model": "unet", "cameras": 4, "loss": "l1", "name": "unet-l1-4cam-vehicle", "bev.channels": ["road", "lane", "route", "vehicle"]}]
+
+
+@pytest.fixture(scope="module")
+def vehicle_sweep(tmp_path_factory) -> dict:
+    import os
+
+    from bevbench.cli import main
+
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    root = tmp_path_factory.mktemp("channels_sweep")
+    bev = copy.deepcopy(resolve("smoke").bev)
+    bev.channels = ALL
+    data = write_synthetic_dataset(root / "data", [("Town01", 0), ("Town01", 1), ("Town01", 2)], 4, bev=bev)
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    argv = ["sweep", "--preset", "smoke", "--data", str(data), "--tracking-uri", uri, "--runs-dir", str(root / "runs"),
+            "--accelerator", "cpu", "--devices", "1",
+            "--set", "train.max_steps=2", "train.log_images=true", "train.figure_frames=1", "loader.train=Town01:01-02",
+            f"sweep.grid={json.dumps(GRID)}", 'sweep.evaluate=["Town01=@val"]']
+    assert main(argv) == 0
+    return {"data": data, "uri": uri, "root": root}
+
 
 def _children(uri: str) -> dict:
     from mlflow import MlflowClient

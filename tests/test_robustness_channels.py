@@ -18,16 +18,30 @@ from bevbench.config import resolve
 from bevbench.data.synthetic import write_synthetic_dataset
 from bevbench.robustness import outputs
 
+ALL = ["road", "lane", "route", "vehicle", "pedestrian"]
+GRID = [{"model": "unet", "cameras": 4, "loss": "l1"},
+        {"model": "unet", "cameras": 4, "loss": "l1", "name": "unet-l1-4cam-vehicle", "bev.channels": ["road", "lane", "route", "vehicle"]}]
 CORRUPTIONS = ["frame-lost", "jpeg"]
 ROUTES = [("Town01", 0), ("Town01", 1), ("Town01", 2)]
 
 
 @pytest.fixture(scope="module")
-def sweep(vehicle_sweep) -> dict:
-    """The shared 5-channel sweep (tests/conftest.py: a study UNet and a vehicle UNet), then robustness on it."""
+def sweep(tmp_path_factory) -> dict:
+    import os
+
     from bevbench.cli import main
 
-    data, uri, root = vehicle_sweep["data"], vehicle_sweep["uri"], vehicle_sweep["root"]
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    root = tmp_path_factory.mktemp("robust_channels")
+    bev = copy.deepcopy(resolve("smoke").bev)
+    bev.channels = ALL
+    data = write_synthetic_dataset(root / "data", ROUTES, 2, bev=bev)
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    argv = ["sweep", "--preset", "smoke", "--data", str(data), "--tracking-uri", uri, "--runs-dir", str(root / "runs"),
+            "--accelerator", "cpu", "--devices", "1",
+            "--set", "train.max_steps=2", "loader.train=Town01:01-02",
+            f"sweep.grid={json.dumps(GRID)}", 'sweep.evaluate=["Town01=@val"]']
+    assert main(argv) == 0
     out = root / "robust"
     argv = ["robustness", "--town", "Town01", "--tracking-uri", uri, "--out", str(out), "--corruptions", *CORRUPTIONS,
             "--severities", "2", "--workers", "0", "--threads", "1"]
