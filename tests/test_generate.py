@@ -83,11 +83,29 @@ def test_generated_dataset_layout_and_counts(reference):
     assert abs((t[1] - t[0]) - (t[-1] - t[-2])) < 1e-3 and s[-1] > s[0]
 
 
-def test_two_workers_give_byte_identical_dataset(reference, tmp_path, cache_dir):
+def test_two_workers_give_byte_identical_dataset(reference, tmp_path, cache_dir, monkeypatch):
+    """Two workers write the same bytes as one; they are not forked from this (threaded) process, and the world
+    pickle they load from is removed afterwards."""
+    import tempfile
+    import threading
+
     out, _ = reference
+
+    def no_fork():
+        raise AssertionError("the render pool forked the calling process")
+
+    monkeypatch.setattr(os, "fork", no_fork)
+    worlds = set(Path(tempfile.gettempdir()).glob("bevbench-world-*"))
+    stop = threading.Event()
+    busy = threading.Thread(target=stop.wait, daemon=True)  # a thread alive in the parent while the pool starts
+    busy.start()
     other = tmp_path / "ds2"
-    generate_dataset(resolve("smoke", _overrides()), other, workers=2, progress=False, texture_cache=cache_dir)
+    try:
+        generate_dataset(resolve("smoke", _overrides()), other, workers=2, progress=False, texture_cache=cache_dir)
+    finally:
+        stop.set()
     assert checksums(other) == checksums(out)
+    assert set(Path(tempfile.gettempdir()).glob("bevbench-world-*")) == worlds
 
 
 def test_other_seed_changes_images_and_reusing_the_folder_is_an_error(reference, tmp_path, cache_dir):

@@ -29,7 +29,7 @@
 
 The plan is :mod:`bevbench.data.plan`, the towns / routes / renderers :mod:`bevbench.data.world`, the
 ``dataset.json`` content and the summary :mod:`bevbench.data.manifest`; their names are re-exported here. This
-module renders: the workers run :func:`render_frames` (inheriting ``_WORLD`` through fork).
+module renders: the workers run :func:`render_frames` (``forkserver`` processes that load ``_WORLD`` from a pickle, :func:`_run`).
 """
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ CHUNK_FRAMES = 16  # frames per worker task
 
 
 # ----------------------------------------------------------------------------------------------- frames
-_WORLD: World | None = None  # set in the parent before the worker pool forks
+_WORLD: World | None = None  # the world being rendered: set in the parent, and in each worker by _worker_init
 _TRAFFIC: dict[tuple[str, int], list] = {}  # per worker process: the actors of the route it renders (simulated once)
 
 
@@ -245,7 +245,7 @@ def generate_dataset(
                 finish(key)
             t_render = time.perf_counter()
             cpu_parent = time.process_time()
-            results = _run(tasks, workers)
+            results = _run(tasks, workers, world)
             for res in results:
                 key = (res["town"], res["route"])
                 rendered += res["frames"]
@@ -274,30 +274,45 @@ def _clean_temp_root(out: Path) -> None:
         p.unlink(missing_ok=True)
 
 
-def _run(tasks: list, workers: int):
-    """Yield worker results: in-process for one worker, else a forked pool (the world is inherited)."""
+def _run(tasks: list, workers: int, world: World):
+    """Yield worker results: in-process for one worker, else a pool of ``forkserver`` processes.
+
+    The workers do not fork this process: it may be running threads (a progress bar's, torch's OpenMP pool after
+    training in the same process, pyarrow's allocator), and a child forked from a threaded process can deadlock
+    on a lock some thread held at the fork. Each worker starts from the clean fork server and loads the world
+    from one pickle written to a temporary file (removed when the pool ends)."""
     if workers == 1 or len(tasks) <= 1:
         for t in tasks:
             yield render_frames(t)
         return
     import multiprocessing as mp
+    import pickle
+    import tempfile
 
-    ctx = mp.get_context("fork")
-    with ctx.Pool(processes=min(workers, len(tasks)), initializer=_worker_init) as pool:
-        yield from pool.imap_unordered(render_frames, tasks)
+    ctx = mp.get_context("forkserver")
+    with tempfile.TemporaryDirectory(prefix="bevbench-world-") as tmp:
+        path = Path(tmp) / "world.pkl"
+        with open(path, "wb") as f:
+            pickle.dump(world, f, protocol=pickle.HIGHEST_PROTOCOL)
+        with ctx.Pool(processes=min(workers, len(tasks)), initializer=_worker_init, initargs=(str(path),)) as pool:
+            yield from pool.imap_unordered(render_frames, tasks)
 
 
-def _worker_init() -> None:
+def _worker_init(world_file: str) -> None:
+    import pickle
     import signal
 
+    global _WORLD
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the pool
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         import cv2
 
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover
         pass
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with open(world_file, "rb") as f:
+        _WORLD = pickle.load(f)
 
 
 class _NoBar:

@@ -1,5 +1,5 @@
 """The generator's world: towns, routes, driven routes, renderers and BEV targets of every town the splits
-name, built once in the parent and inherited by the forked workers (:mod:`bevbench.data.generate`).
+name, built once in the parent and handed to the render workers as one pickle (:mod:`bevbench.data.generate`).
 """
 from __future__ import annotations
 
