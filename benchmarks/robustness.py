@@ -2,7 +2,7 @@
 
     python benchmarks/robustness.py [--preset quick] [--frames 16] [--project-frames 300] \\
         [--workers 2] [--threads 1] [--corruptions NAME ...] [--no-fold] [--precision bf16-mixed] [--devices N] \\
-        [--baseline] --out reports/benchmarks/robustness.json
+        [--engine openvino] [--baseline | --baseline-torch] --out reports/benchmarks/robustness.json
 
 The six study models of the preset (``sweep.grid``: CVT 3/4 cameras and UNet 4 cameras, focal and L1) are built
 with random weights: the cost of a forward pass does not depend on the weights, so this measures what a
@@ -17,9 +17,10 @@ JSON keys: ``wall_s`` and ``cpu_s`` (main process + loader workers) of the run, 
 ``meets_target``; ``passes`` (model seconds per pass), ``forward_calls``, ``backbone_cache`` hit counts, the
 machine (cores, load average before and after: other processes make the figures pessimistic).
 
-``--no-fold``, ``--precision`` and ``--devices`` choose the fast path's options as ``bevbench robustness`` does
-(default: folded BatchNorms, fp32, 1 process). ``--baseline`` first runs the baseline (no fold, fp32, 1 process)
-in the same process on the same data, then the chosen path, and writes both (``baseline``, ``fast``) with
+``--no-fold``, ``--precision``, ``--engine`` and ``--devices`` choose the fast path's options as ``bevbench
+robustness`` does (default: folded BatchNorms, fp32, torch, 1 process). ``--baseline`` first runs the baseline (no
+fold, fp32, torch, 1 process) in the same process on the same data, then the chosen path, and writes both
+(``baseline``, ``fast``); ``--baseline-torch`` makes the baseline the chosen path on ``--engine torch``; either way with
 ``speedup_wall`` / ``speedup_cpu`` and ``max_iou_diff`` (the largest IoU difference of any model, corruption,
 severity and channel between the two: the price of the fast path's numerics).
 """
@@ -58,7 +59,7 @@ def _models(preset: str):
     return models
 
 
-def measure(args, data, sel, *, fold: bool, precision: str, devices: int) -> tuple[dict, object]:
+def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine: str = "torch") -> tuple[dict, object]:
     """One timed run of the catalogue; returns its figures and the result rows."""
     import torch
 
@@ -67,7 +68,7 @@ def measure(args, data, sel, *, fold: bool, precision: str, devices: int) -> tup
     t0 = time.perf_counter()
     models = _models(args.preset)
     build_s = time.perf_counter() - t0
-    kw = dict(frames=args.frames, batch_size=args.batch_size, fold=fold, precision=precision)
+    kw = dict(frames=args.frames, batch_size=args.batch_size, fold=fold, precision=precision, engine=engine)
     if devices > 1:
         from bevbench.robustness.parallel import evaluate_parallel
 
@@ -78,7 +79,8 @@ def measure(args, data, sel, *, fold: bool, precision: str, devices: int) -> tup
     per_frame = (rt["wall_s"] - rt["setup_s"]) / n
     projected = rt["setup_s"] + per_frame * args.project_frames
     out = {
-        "fold": fold, "precision": precision, "devices": devices,
+        "fold": fold, "precision": precision, "devices": devices, "engine": engine,
+        "engine_setup_s": round(rt.get("engine_setup_s", 0.0), 2),
         "frames": n,
         "models": [m.label for m in models],
         "evaluations": int(len(rows)),
@@ -129,7 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-fold", action="store_true", help="fast path without BatchNorm folding")
     ap.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"])
     ap.add_argument("--devices", type=int, default=1)
+    ap.add_argument("--engine", default="torch", choices=["torch", "openvino"])
     ap.add_argument("--baseline", action="store_true", help="also run the baseline (no fold, fp32, 1 process) first and compare")
+    ap.add_argument("--baseline-torch", action="store_true",
+                    help="the baseline is the chosen path with --engine torch (same fold, precision, devices): what the engine buys")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
@@ -149,9 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bevbench-robust-bench-") as tmp:
         per_route = math.ceil(args.frames / 2)
         data = write_synthetic_dataset(Path(tmp) / "data", [("Town02", 0), ("Town02", 1)], per_route, rig=base.rig, bev=base.bev)
-        if args.baseline:
+        if args.baseline_torch:
+            args.baseline = True
+            out["baseline"], rows_base = measure(args, data, sel, fold=not args.no_fold, precision=args.precision, devices=args.devices)
+        elif args.baseline:
             out["baseline"], rows_base = measure(args, data, sel, fold=False, precision="32-true", devices=1)
-        fast, rows = measure(args, data, sel, fold=not args.no_fold, precision=args.precision, devices=args.devices)
+        fast, rows = measure(args, data, sel, fold=not args.no_fold, precision=args.precision, devices=args.devices, engine=args.engine)
     if args.baseline:
         out["fast"] = fast
         b = out["baseline"]

@@ -34,6 +34,10 @@ def register(subparsers) -> None:
     p.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"],
                    help="32-true (default) or bf16-mixed: CPU bf16 autocast, faster on CPUs with AVX-512 BF16 / AMX, "
                    "about 1.1x on top of folding here, IoUs within 0.005 of fp32 on the smoke sweep (docs/robustness.md, Speed)")
+    p.add_argument("--engine", default="torch", choices=["torch", "openvino"],
+                   help="what runs the CVTs' backbones: torch (default) or openvino (OpenVINO Runtime, pip install "
+                   "'bevbench[openvino]'; 1.6x less backbone time in fp32 with features equal to 3e-8, 1.8x in bf16; "
+                   "docs/robustness.md, Speed)")
     p.add_argument("--devices", type=int, default=1, metavar="N",
                    help="split the models over N CPU processes (Lightning Fabric ddp_spawn; default 1); --workers are shared out")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
@@ -63,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         fold=not args.no_fold,
         precision=args.precision,
         devices=args.devices,
+        engine=args.engine,
     )
     for model, s in result.summary.items():
         print(f"{model:>16}: clean mIoU {s['clean_mean_iou']:.3f}  mRR {s['mrr']:.3f}  worst {s['worst'] or '-'} ({s['worst_rr']:.2f})")

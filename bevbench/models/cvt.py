@@ -270,11 +270,16 @@ class CrossViewTransformer(nn.Module):
         self.decoder = nn.Sequential(*blocks)
         self.head = nn.Sequential(conv_bn_relu(ch, ch), nn.Conv2d(ch, out_channels, 1))
 
+    def resize_images(self, x: torch.Tensor) -> torch.Tensor:
+        """Camera images x [M,3,H,W] -> [M,3,H',W'] at ``input_hw`` (x itself when unset or already that size)."""
+        if self.input_hw is not None and self.input_hw != tuple(x.shape[-2:]):
+            x = F.interpolate(x, size=self.input_hw, mode="bilinear", align_corners=False, antialias=True)  # [M,3,H',W']
+        return x
+
     def encode_images(self, x: torch.Tensor) -> list[torch.Tensor]:
         """Camera images x [M,3,H,W] -> backbone features [M,C_s,H_s,W_s] per scale: resized to ``input_hw``
         first when set. Each image is encoded on its own (the robustness feature cache relies on it)."""
-        if self.input_hw is not None and self.input_hw != tuple(x.shape[-2:]):
-            x = F.interpolate(x, size=self.input_hw, mode="bilinear", align_corners=False, antialias=True)  # [M,3,H',W']
+        x = self.resize_images(x)  # [M,3,H',W']
         if self.backbone.model.conv_stem.weight.is_contiguous(memory_format=torch.channels_last):
             x = x.contiguous(memory_format=torch.channels_last)
         return self.backbone(x)  # list of [M,C_s,H_s,W_s]

@@ -72,6 +72,7 @@ def merge(gathered: list[tuple[int, Any, str | None]], labels: list[str]) -> tup
     runtime["forward_calls"] = sum(r["forward_calls"] for r in rts)
     runtime["backbone_cache"] = {k: v for r in rts for k, v in r["backbone_cache"].items()}
     runtime["folded_batchnorms"] = {k: v for r in rts for k, v in r["folded_batchnorms"].items()}
+    runtime["engine_setup_s"] = max(r.get("engine_setup_s", 0.0) for r in rts)
     runtime["passes"] = [dict(p, model_s=round(sum(r["passes"][i]["model_s"] for r in rts), 3)) for i, p in enumerate(rts[0]["passes"])]
     runtime["per_rank"] = [{k: r[k] for k in ("wall_s", "setup_s", "cpu_s", "forward_calls")} for r in rts]
     return rows, runtime, notes, parts[0][3]

@@ -22,7 +22,8 @@ loader reads the union of the models' channels once (:func:`~bevbench.robustness
 
 Speed options (docs/robustness.md, Speed): ``fold`` folds each model's BatchNorms into the convolutions before
 anything runs (:func:`bevbench.models.fold.fold_batchnorm`, same logits to 1e-4), ``precision="bf16-mixed"``
-runs every forward under ``torch.autocast("cpu", torch.bfloat16)``, and ``devices`` > 1 splits the models over
+runs every forward under ``torch.autocast("cpu", torch.bfloat16)``, ``engine="openvino"`` runs the CVTs'
+backbones in OpenVINO Runtime (:mod:`bevbench.robustness.engine`), and ``devices`` > 1 splits the models over
 that many CPU processes (:mod:`bevbench.robustness.parallel`).
 """
 from __future__ import annotations
@@ -46,6 +47,7 @@ from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
 from bevbench.robustness.cache import FeatureCache, attach
 from bevbench.robustness.channels import check_stored_channels, union_channels
+from bevbench.robustness.engine import apply_engine, check_engine
 from bevbench.robustness.ops import ImageCorruptor, apply_instance, translation_error, yaw_error
 
 log = logging.getLogger(__name__)
@@ -271,9 +273,11 @@ def evaluate_models(
     progress: bool = False,
     fold: bool = True,
     precision: str = "32-true",
+    engine: str = "torch",
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
-    BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast.
+    BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast, ``engine``
+    "openvino" runs the CVTs' image encoders in OpenVINO (:mod:`bevbench.robustness.engine`, in place).
 
     Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
     """
@@ -290,6 +294,7 @@ def evaluate_models(
     if frames < 0:
         raise BevbenchError(f"must be >= 0, got {frames}", field="--frames")
     precision = check_precision(precision)
+    engine = check_engine(engine)
     if batch_size <= 0 or workers < 0:
         raise BevbenchError(f"batch size must be > 0 and workers >= 0, got {batch_size}, {workers}", field="--batch-size/--workers")
     t_wall, t_cpu = time.perf_counter(), time.process_time()
@@ -319,6 +324,12 @@ def evaluate_models(
     # probe each model on one batch, then plan the passes and instances
     sample = finalize_batch(_collate([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]]))
     folded = {m.label: fold_batchnorm(m.module.eval()) if fold else 0 for m in models}
+    t_engine = time.perf_counter()
+    for m in models:
+        note = apply_engine(m.label, m.module.net, engine, precision, torch.get_num_threads())
+        if note:
+            notes.append(note)
+    engine_s = time.perf_counter() - t_engine
     for m in models:
         with autocast(precision):
             probe(m, sample)
@@ -415,6 +426,8 @@ def evaluate_models(
         "fold": bool(fold),
         "folded_batchnorms": folded,
         "precision": precision,
+        "engine": engine,
+        "engine_setup_s": round(engine_s, 3),
         "devices": 1,
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
         "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
@@ -440,12 +453,13 @@ def run_robustness(
     fold: bool = True,
     precision: str = "32-true",
     devices: int = 1,
+    engine: str = "torch",
 ) -> RobustnessResult:
     """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
     (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
     ``log_to_mlflow`` is False, log ``{town}-robust/...`` metrics on each child and the files on the parent.
     ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default). ``fold``,
-    ``precision`` and ``devices`` are the speed options (module docstring)."""
+    ``precision``, ``engine`` and ``devices`` are the speed options (module docstring)."""
     from bevbench.report.build import find_data_dir
     from bevbench.report.data import load_sweep
     from bevbench.robustness import outputs
@@ -453,6 +467,11 @@ def run_robustness(
 
     sel = selection or cat.make_selection()
     precision = check_precision(precision)
+    engine = check_engine(engine)
+    if engine != "torch":
+        from bevbench.robustness.engine import require_openvino
+
+        require_openvino()  # not installed: the one-line error before the sweep is loaded
     if devices < 1:
         raise BevbenchError(f"must be >= 1, got {devices}", field="--devices")
     if threads < 0:
@@ -469,7 +488,7 @@ def run_robustness(
     with tempfile.TemporaryDirectory(prefix="bevbench-robust-") as tmp:  # checkpoints: loaded into memory, then removed
         models = load_models(sweep, Path(tmp), notes)
     load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
-    kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision)
+    kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision, engine=engine)
     if devices > 1 and len(models) > 1:
         from bevbench.robustness.parallel import evaluate_parallel
 
