@@ -59,6 +59,15 @@ def test_camera_crash_blacks_only_that_camera():
     assert not torch.equal(b["images"][:, 1], black.expand(3, -1, -1, -1))  # the input batch is not modified
 
 
+def test_blind_reference_blacks_every_camera_and_nothing_else():
+    b = _batch()
+    out = ops.apply_instance(b, CAMS, cat.BLIND)
+    black = ops.black_image(16, 28)
+    assert torch.equal(out["images"], black.expand(3, len(CAMS), -1, -1, -1))
+    _unchanged(out, b, "intrinsics", "extrinsics", "trajectory", "bev")
+    assert cat.BLIND.group == "reference" and cat.BLIND.key == "blind" and "blind" not in cat.CATALOGUE
+
+
 def test_camera_crash_sets_each_camera_in_turn():
     assert cat.camera_sets(CAMS, 1) == [("left",), ("front",), ("right",), ("rear",)]
     assert cat.camera_sets(CAMS, 2, "rear") == [("left", "rear")]

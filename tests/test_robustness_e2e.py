@@ -59,6 +59,21 @@ def test_cvt_runs_with_a_camera_removed_and_unet_rows_say_not_applicable(robust)
     assert "n/a" in md
 
 
+def test_blind_reference_row_is_reported_and_left_out_of_the_mrr(robust):
+    js = json.loads((robust / "robustness.json").read_text())
+    agg = outputs.aggregate(pd.read_csv(robust / "robustness.csv"))
+    for m in MODEL_ORDER:
+        s = js["summary"][m]
+        blind = agg[(agg["model"] == m) & (agg["corruption"] == "blind")].iloc[0]
+        assert blind["group"] == "reference" and int(blind["variants"]) == 1
+        assert abs(s["blind_mean_iou"] - float(blind["mean_iou"])) < 1e-9 and abs(s["blind_rr"] - float(blind["rr"])) < 1e-9
+        cor = agg[(agg["model"] == m) & ~agg["corruption"].isin(["clean", "blind"]) & agg["applicable"]]
+        mrr = cor.groupby("corruption")["rr"].mean().mean()  # over the catalogue's corruptions only
+        assert abs(s["mrr"] - mrr) < 1e-9 and s["worst"] != "blind"
+    md = (robust / "robustness.md").read_text()
+    assert "Blind mIoU (ratio)" in md and "| blind | – |" in md
+
+
 def test_metrics_on_children_and_files_on_parent(robust, smoke_sweep):
     client = mlflow.MlflowClient(smoke_sweep["uri"])
     children = client.search_runs([client.get_run(smoke_sweep["parent"]).info.experiment_id],

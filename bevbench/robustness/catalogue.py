@@ -25,6 +25,7 @@ from typing import Sequence
 from bevbench.errors import BevbenchError, unknown_name
 
 GROUPS = ("sensor", "calibration", "image", "scene")
+BLIND_NAME = "blind"  # the blind reference (:data:`BLIND`)
 SEVERITIES = (1, 2, 3)
 
 
@@ -127,12 +128,14 @@ class Instance:
 
     @property
     def group(self) -> str:
-        return "clean" if self.corruption == "clean" else CATALOGUE[self.corruption].group
+        if self.corruption in ("clean", BLIND_NAME):
+            return "clean" if self.corruption == "clean" else "reference"
+        return CATALOGUE[self.corruption].group
 
     @property
     def key(self) -> str:
         """Split name of the aggregated result: ``{corruption}-{severity}`` (``clean`` for the clean images)."""
-        return "clean" if self.corruption == "clean" else f"{self.corruption}-{self.severity}"
+        return self.corruption if self.corruption in ("clean", BLIND_NAME) else f"{self.corruption}-{self.severity}"
 
     @property
     def variant_name(self) -> str:
@@ -140,6 +143,11 @@ class Instance:
 
 
 CLEAN = Instance("clean", 0)
+#: The blind reference, evaluated for every model in every run (not a corruption: no severities, left out of the
+#: mRR and the worst corruption): every camera image black, so the model sees only the route raster (and K, E).
+#: Its IoU is what a model scores without looking at the cameras; a clean score close to it means the model
+#: hardly uses them, and its resilience rates then say little about robustness.
+BLIND = Instance(BLIND_NAME, 0)
 
 
 def camera_sets(cameras: Sequence[str], k: int, start: str | None = None) -> list[tuple[str, ...]]:

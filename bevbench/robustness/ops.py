@@ -186,6 +186,8 @@ def apply_instance(batch: dict[str, Any], cameras: Sequence[str], inst: Instance
     instance; image and scene corruptions (already in the images) and ``clean`` return ``batch`` itself.
     Only the changed tensors are copies."""
     name = inst.corruption
+    if name == "blind":  # the blind reference: every camera black
+        return dict(batch, images=blacken(batch["images"], np.ones(batch["images"].shape[:2], bool)))
     if name not in CATALOGUE or CATALOGUE[name].group in ("image", "scene"):
         return batch
     level = CATALOGUE[name].level(inst.severity)

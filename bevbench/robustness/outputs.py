@@ -77,7 +77,7 @@ def aggregate(rows: pd.DataFrame) -> pd.DataFrame:
         agg[f"rr_{c}"] = np.where(base > 0, agg[f"iou_{c}"] / base.where(base > 0), np.nan)
     agg["mean_iou"] = agg[[f"iou_{c}" for c in CHANNELS]].mean(axis=1, skipna=False)  # the study's three
     agg["rr"] = agg[[f"rr_{c}" for c in CHANNELS]].mean(axis=1)
-    order = {n: i for i, n in enumerate(["clean", *cat.CATALOGUE])}
+    order = {n: i for i, n in enumerate(["clean", cat.BLIND_NAME, *cat.CATALOGUE])}
     agg["_o"] = agg["corruption"].map(order)
     return agg.sort_values(["model", "_o", "severity"], kind="stable").drop(columns="_o").reset_index(drop=True)
 
@@ -96,10 +96,15 @@ def summary(agg: pd.DataFrame, models: list[str]) -> dict[str, dict[str, Any]]:
     for m in models:
         a = agg[agg["model"] == m]
         clean = a[a["corruption"] == "clean"].iloc[0]
-        cor = a[(a["corruption"] != "clean") & a["applicable"]]
+        cor = a[~a["corruption"].isin(["clean", cat.BLIND_NAME]) & a["applicable"]]
+        blind = a[a["corruption"] == cat.BLIND_NAME]
         mine = [c for c in chans if c in CHANNELS or np.isfinite(float(clean[f"iou_{c}"]))]
         s: dict[str, Any] = {f"clean_iou_{c}": float(clean[f"iou_{c}"]) for c in mine}
         s["clean_mean_iou"] = float(clean["mean_iou"])
+        if len(blind):  # the blind reference (every camera black): its IoU and its ratio to clean
+            s.update({f"blind_iou_{c}": float(blind.iloc[0][f"iou_{c}"]) for c in mine})
+            s["blind_mean_iou"] = float(blind.iloc[0]["mean_iou"])
+            s["blind_rr"] = float(blind.iloc[0]["rr"])
         for c in mine:
             s[f"mrr_{c}"] = _mrr(cor, f"rr_{c}")
         vals = [s[f"mrr_{c}"] for c in CHANNELS if np.isfinite(s[f"mrr_{c}"])]
@@ -122,11 +127,14 @@ def _f(v: float, digits: int = 3) -> str:
 def _summary_rows(summ: dict[str, dict[str, Any]], groups: list[str]) -> tuple[list[str], list[list[str]]]:
     extra = [c for c in EXTRA_HEADINGS if any(f"mrr_{c}" in s for s in summ.values())]
     shown = [*HEADINGS, *extra]
-    head = ["Model", "Clean mIoU", *[f"mRR {_heading(c)}" for c in shown], "mRR", *[f"mRR {g}" for g in groups], "Worst corruption"]
+    blind = any("blind_mean_iou" in s for s in summ.values())
+    head = ["Model", "Clean mIoU", *(["Blind mIoU (ratio)"] if blind else []), *[f"mRR {_heading(c)}" for c in shown], "mRR",
+            *[f"mRR {g}" for g in groups], "Worst corruption"]
     rows = []
     for m, s in summ.items():
         worst = f"{s['worst']} ({_f(s['worst_rr'], 2)})" if s["worst"] else "–"
-        rows.append([m, _f(s["clean_mean_iou"]), *[_f(s.get(f"mrr_{c}", math.nan)) for c in shown], _f(s["mrr"]),
+        cells = [f"{_f(s.get('blind_mean_iou', math.nan))} ({_f(s.get('blind_rr', math.nan), 2)})"] if blind else []
+        rows.append([m, _f(s["clean_mean_iou"]), *cells, *[_f(s.get(f"mrr_{c}", math.nan)) for c in shown], _f(s["mrr"]),
                      *[_f(s[f"mrr_{g}"]) for g in groups], worst])
     return head, rows
 
@@ -150,7 +158,7 @@ def _detail_rows(agg: pd.DataFrame, models: list[str]) -> tuple[list[str], list[
                 cells.append(_f(v))
             else:
                 cells.append(f"{_f(v)} ({_f(float(part.at[m, 'rr']), 2)})")
-        rows.append([corr, "–" if corr == "clean" else str(sev), *cells])
+        rows.append([corr, "–" if corr in ("clean", cat.BLIND_NAME) else str(sev), *cells])
         bold.append([False, False, *[bool(np.isfinite(v) and v == best) for v in vals]])
     return head, rows, bold
 
@@ -271,7 +279,9 @@ def write_outputs(result) -> list[Path]:
     md = [f"# Robustness on {result.town}", "", what, "",
           "Resilience rate (RR) = IoU under the corruption / clean IoU on the same frames; mRR = mean over corruptions "
           "of the mean over severities (overall: mean of the study's three channels road, lane, route; vehicle / pedestrian "
-          "columns only for the models trained with them). n/a = not applicable, left out of the means.",
+          "columns only for the models trained with them). n/a = not applicable, left out of the means. "
+          "Blind = every camera image black (the model sees only the route raster): not a corruption, left out of the "
+          "mRR; its ratio to clean near 1 means the model hardly uses the cameras, and its RRs then say little.",
           "", "## Summary", "", markdown_table(sh, sr),
           "## Mean IoU of the three channels (RR in parentheses)", "",
           "Best model per row in bold; per-channel values and every camera variant in [robustness.csv](robustness.csv).", "",
@@ -349,7 +359,7 @@ def update_report_md(out_dir: str | Path) -> bool:
 
 
 def log_to_mlflow(result) -> None:
-    """``{town}-robust/{corruption}-{severity}/iou_<channel>`` (and ``clean``, ``mrr``, ``mrr_<channel>``) on
+    """``{town}-robust/{corruption}-{severity}/iou_<channel>`` (and ``clean``, ``blind``, ``mrr``, ``mrr_<channel>``) on
     each child run; the files onto the sweep's parent run under ``report/<town>/``."""
     import time
 
@@ -363,14 +373,14 @@ def log_to_mlflow(result) -> None:
         a = result.aggregate[(result.aggregate["model"] == m) & result.aggregate["applicable"]]
         metrics = []
         for r in a.itertuples(index=False):
-            key = "clean" if r.corruption == "clean" else f"{r.corruption}-{r.severity}"
+            key = r.corruption if r.corruption in ("clean", cat.BLIND_NAME) else f"{r.corruption}-{r.severity}"
             for c in channels_in(result.aggregate.columns):  # NaN (not logged) for channels the model lacks
                 v = getattr(r, f"iou_{c}")
                 if np.isfinite(v):
                     metrics.append(Metric(f"{prefix}/{key}/iou_{c}", float(v), now, 0))
         s = result.summary[m]
-        for k in ("mrr", *[f"mrr_{c}" for c in ALL_CHANNELS if f"mrr_{c}" in s]):
-            if np.isfinite(s[k]):
+        for k in ("mrr", "blind_rr", *[f"mrr_{c}" for c in ALL_CHANNELS if f"mrr_{c}" in s]):
+            if k in s and np.isfinite(s[k]):
                 metrics.append(Metric(f"{prefix}/{k}", float(s[k]), now, 0))
         for i in range(0, len(metrics), 900):
             client.log_batch(run_ids[m], metrics=metrics[i:i + 900])

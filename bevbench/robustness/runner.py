@@ -247,7 +247,7 @@ def plan(models: list[LoadedModel], sel: cat.Selection) -> tuple[list[Pass], dic
         lists: list[list[cat.Instance]] = []
         for p in passes:
             if p.kind == "clean":
-                insts = [cat.CLEAN]
+                insts = [cat.CLEAN, cat.BLIND]
                 for name in sel.corruptions:
                     if name in cat.BATCH_KINDS:
                         for s in sel.severities:
