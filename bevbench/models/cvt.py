@@ -213,6 +213,13 @@ class TrajectoryEncoder(nn.Module):
         return y
 
 
+def resize_images(x: torch.Tensor, input_hw: tuple[int, int] | None) -> torch.Tensor:
+    """Images x [M,3,H,W] -> [M,3,H',W'] at ``input_hw`` (antialiased bilinear); x itself when None or equal."""
+    if input_hw is not None and tuple(input_hw) != tuple(x.shape[-2:]):
+        x = F.interpolate(x, size=tuple(input_hw), mode="bilinear", align_corners=False, antialias=True)  # [M,3,H',W']
+    return x
+
+
 class CrossViewTransformer(nn.Module):
     """CVT: ``forward(batch) -> logits [B,3,h,w]`` (road, lane, route) on the BEV grid.
 
@@ -272,9 +279,7 @@ class CrossViewTransformer(nn.Module):
 
     def resize_images(self, x: torch.Tensor) -> torch.Tensor:
         """Camera images x [M,3,H,W] -> [M,3,H',W'] at ``input_hw`` (x itself when unset or already that size)."""
-        if self.input_hw is not None and self.input_hw != tuple(x.shape[-2:]):
-            x = F.interpolate(x, size=self.input_hw, mode="bilinear", align_corners=False, antialias=True)  # [M,3,H',W']
-        return x
+        return resize_images(x, self.input_hw)
 
     def encode_images(self, x: torch.Tensor) -> list[torch.Tensor]:
         """Camera images x [M,3,H,W] -> backbone features [M,C_s,H_s,W_s] per scale: resized to ``input_hw``

@@ -13,7 +13,9 @@
 The UNet runs in torch whatever the engine (it has no per-image encoder, and its whole network in OpenVINO
 was slower than torch bf16 here: 42 vs 28 ms/frame); the run's notes say so. The converted encoder is an
 instance attribute of the network (``net.encode_images``), so the feature cache
-(:mod:`bevbench.robustness.cache`) wraps it as it wraps torch's, and the checkpoint is unchanged.
+(:mod:`bevbench.robustness.cache`) wraps it as it wraps torch's, and the checkpoint is unchanged; at the end of
+the run :func:`detach` removes both and releases the OpenVINO objects (no reference cycle is left for the
+garbage collector to finalise at some later, arbitrary point).
 """
 from __future__ import annotations
 
@@ -50,7 +52,7 @@ class OpenVinoEncoder:
     def __init__(self, net, precision: str = "32-true", threads: int = 1):
         ov = require_openvino()
         h, w = net.input_hw or net.image_hw
-        self.resize = net.resize_images
+        self.input_hw = net.input_hw  # no reference to the network: no cycle left for the garbage collector
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # OpenVINO traces with torch.jit.trace, which warns that it is deprecated
             model = ov.convert_model(net.backbone.eval(), example_input=torch.zeros(2, 3, h, w), input=[(-1, 3, h, w)])
@@ -65,9 +67,17 @@ class OpenVinoEncoder:
         self.request = self.compiled.create_infer_request()
         self.hw = (h, w)
 
+    def close(self) -> None:
+        """Release the compiled model and its request now (not whenever the garbage collector gets to them)."""
+        self.request = self.compiled = None
+
     def __call__(self, x: torch.Tensor) -> list[torch.Tensor]:
+        from bevbench.models.cvt import resize_images
+
+        if self.compiled is None:
+            raise RuntimeError("this OpenVINO encoder was closed")
         with torch.autocast("cpu", enabled=False):
-            x = self.resize(x.float())  # [M,3,H',W']
+            x = resize_images(x.float(), self.input_hw)  # [M,3,H',W']
         res = self.request.infer([x.contiguous().numpy()])  # outputs copied out of the request
         return [torch.from_numpy(res[o]) for o in self.compiled.outputs]  # list of [M,C_s,H_s,W_s]
 
@@ -83,3 +93,13 @@ def apply_engine(label: str, net, engine: str, precision: str, threads: int) -> 
         return f"{label}: runs in torch under --engine {engine} (no per-image encoder; the whole UNet in OpenVINO was slower than torch)"
     net.encode_images = OpenVinoEncoder(net, precision, threads)
     return None
+
+
+def detach(net) -> None:
+    """Undo :func:`apply_engine` and :func:`bevbench.robustness.cache.attach` on ``net``: the instance attribute
+    ``encode_images`` (a feature cache, an OpenVINO encoder, or a cache around one) is removed, so the network's
+    own method is back, and an OpenVINO encoder is closed."""
+    enc = net.__dict__.pop("encode_images", None)
+    inner = getattr(enc, "inner", enc)  # a FeatureCache wraps the encoder
+    if isinstance(inner, OpenVinoEncoder):
+        inner.close()

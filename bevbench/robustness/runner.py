@@ -47,7 +47,7 @@ from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
 from bevbench.robustness.cache import FeatureCache, attach
 from bevbench.robustness.channels import check_stored_channels, union_channels
-from bevbench.robustness.engine import apply_engine, check_engine
+from bevbench.robustness.engine import apply_engine, check_engine, detach
 from bevbench.robustness.ops import ImageCorruptor, apply_instance, translation_error, yaw_error
 
 log = logging.getLogger(__name__)
@@ -432,6 +432,9 @@ def evaluate_models(
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
         "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
     }
+    for m in models:  # the networks as they came (folded), without the cache or the engine
+        detach(m.module.net)
+        m.cache = None
     return pd.DataFrame(rows), runtime, notes, n
 
 
