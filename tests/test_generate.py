@@ -85,7 +85,7 @@ def test_generated_dataset_layout_and_counts(reference):
 
 def test_two_workers_give_byte_identical_dataset(reference, tmp_path, cache_dir, monkeypatch):
     """Two workers write the same bytes as one; they are not forked from this (threaded) process, and the world
-    pickle they load from is removed afterwards."""
+    pickle they load from (in the dataset folder) is removed afterwards."""
     import tempfile
     import threading
 
@@ -104,7 +104,7 @@ def test_two_workers_give_byte_identical_dataset(reference, tmp_path, cache_dir,
         generate_dataset(resolve("smoke", _overrides()), other, workers=2, progress=False, texture_cache=cache_dir)
     finally:
         stop.set()
-    assert checksums(other) == checksums(out)
+    assert checksums(other) == checksums(out)  # every file, dot files included: no .world-*.tmp left
     assert set(Path(tempfile.gettempdir()).glob("bevbench-world-*")) == worlds
 
 

@@ -245,7 +245,7 @@ def generate_dataset(
                 finish(key)
             t_render = time.perf_counter()
             cpu_parent = time.process_time()
-            results = _run(tasks, workers, world)
+            results = _run(tasks, workers, world, out)
             for res in results:
                 key = (res["town"], res["route"])
                 rendered += res["frames"]
@@ -274,28 +274,30 @@ def _clean_temp_root(out: Path) -> None:
         p.unlink(missing_ok=True)
 
 
-def _run(tasks: list, workers: int, world: World):
+def _run(tasks: list, workers: int, world: World, out: Path):
     """Yield worker results: in-process for one worker, else a pool of ``forkserver`` processes.
 
     The workers do not fork this process: it may be running threads (a progress bar's, torch's OpenMP pool after
     training in the same process, pyarrow's allocator), and a child forked from a threaded process can deadlock
     on a lock some thread held at the fork. Each worker starts from the clean fork server and loads the world
-    from one pickle written to a temporary file (removed when the pool ends)."""
+    from one pickle, ``out/.world-<pid>.tmp``: removed when the pool ends, and, after a kill -9, by the next run
+    into ``out`` (every ``.*.tmp`` there is a leftover), so a killed run leaves nothing in the system temp folder."""
     if workers == 1 or len(tasks) <= 1:
         for t in tasks:
             yield render_frames(t)
         return
     import multiprocessing as mp
     import pickle
-    import tempfile
 
     ctx = mp.get_context("forkserver")
-    with tempfile.TemporaryDirectory(prefix="bevbench-world-") as tmp:
-        path = Path(tmp) / "world.pkl"
+    path = Path(out) / f".world-{os.getpid()}.tmp"
+    try:
         with open(path, "wb") as f:
             pickle.dump(world, f, protocol=pickle.HIGHEST_PROTOCOL)
         with ctx.Pool(processes=min(workers, len(tasks)), initializer=_worker_init, initargs=(str(path),)) as pool:
             yield from pool.imap_unordered(render_frames, tasks)
+    finally:
+        path.unlink(missing_ok=True)
 
 
 def _worker_init(world_file: str) -> None:
