@@ -26,6 +26,13 @@ from bevbench.errors import BevbenchError, unknown_name
 
 GROUPS = ("sensor", "calibration", "image", "scene")
 BLIND_NAME = "blind"  # the blind reference (:data:`BLIND`)
+#: The evaluations without severities and outside the mRR: the clean images and the blind reference.
+UNGRADED = ("clean", BLIND_NAME)
+
+
+def split_key(corruption: str, severity: int) -> str:
+    """Name of an aggregated result: ``{corruption}-{severity}``, or the bare name for :data:`UNGRADED` ones."""
+    return corruption if corruption in UNGRADED else f"{corruption}-{int(severity)}"
 SEVERITIES = (1, 2, 3)
 
 
@@ -128,14 +135,14 @@ class Instance:
 
     @property
     def group(self) -> str:
-        if self.corruption in ("clean", BLIND_NAME):
+        if self.corruption in UNGRADED:
             return "clean" if self.corruption == "clean" else "reference"
         return CATALOGUE[self.corruption].group
 
     @property
     def key(self) -> str:
         """Split name of the aggregated result: ``{corruption}-{severity}`` (``clean`` for the clean images)."""
-        return self.corruption if self.corruption in ("clean", BLIND_NAME) else f"{self.corruption}-{self.severity}"
+        return split_key(self.corruption, self.severity)
 
     @property
     def variant_name(self) -> str:

@@ -77,7 +77,7 @@ def aggregate(rows: pd.DataFrame) -> pd.DataFrame:
         agg[f"rr_{c}"] = np.where(base > 0, agg[f"iou_{c}"] / base.where(base > 0), np.nan)
     agg["mean_iou"] = agg[[f"iou_{c}" for c in CHANNELS]].mean(axis=1, skipna=False)  # the study's three
     agg["rr"] = agg[[f"rr_{c}" for c in CHANNELS]].mean(axis=1)
-    order = {n: i for i, n in enumerate(["clean", cat.BLIND_NAME, *cat.CATALOGUE])}
+    order = {n: i for i, n in enumerate([*cat.UNGRADED, *cat.CATALOGUE])}
     agg["_o"] = agg["corruption"].map(order)
     return agg.sort_values(["model", "_o", "severity"], kind="stable").drop(columns="_o").reset_index(drop=True)
 
@@ -96,7 +96,7 @@ def summary(agg: pd.DataFrame, models: list[str]) -> dict[str, dict[str, Any]]:
     for m in models:
         a = agg[agg["model"] == m]
         clean = a[a["corruption"] == "clean"].iloc[0]
-        cor = a[~a["corruption"].isin(["clean", cat.BLIND_NAME]) & a["applicable"]]
+        cor = a[~a["corruption"].isin(cat.UNGRADED) & a["applicable"]]
         blind = a[a["corruption"] == cat.BLIND_NAME]
         mine = [c for c in chans if c in CHANNELS or np.isfinite(float(clean[f"iou_{c}"]))]
         s: dict[str, Any] = {f"clean_iou_{c}": float(clean[f"iou_{c}"]) for c in mine}
@@ -158,7 +158,7 @@ def _detail_rows(agg: pd.DataFrame, models: list[str]) -> tuple[list[str], list[
                 cells.append(_f(v))
             else:
                 cells.append(f"{_f(v)} ({_f(float(part.at[m, 'rr']), 2)})")
-        rows.append([corr, "–" if corr in ("clean", cat.BLIND_NAME) else str(sev), *cells])
+        rows.append([corr, "–" if corr in cat.UNGRADED else str(sev), *cells])
         bold.append([False, False, *[bool(np.isfinite(v) and v == best) for v in vals]])
     return head, rows, bold
 
@@ -373,7 +373,7 @@ def log_to_mlflow(result) -> None:
         a = result.aggregate[(result.aggregate["model"] == m) & result.aggregate["applicable"]]
         metrics = []
         for r in a.itertuples(index=False):
-            key = r.corruption if r.corruption in ("clean", cat.BLIND_NAME) else f"{r.corruption}-{r.severity}"
+            key = cat.split_key(r.corruption, r.severity)
             for c in channels_in(result.aggregate.columns):  # NaN (not logged) for channels the model lacks
                 v = getattr(r, f"iou_{c}")
                 if np.isfinite(v):
