@@ -1,5 +1,5 @@
 """The OpenVINO engine checks of ``test_robustness_engine.py``, run in a child process each
-(``python tests/engine_checks.py NAME [ARGS]``; exit 0 = passed): OpenVINO's runtime (its TBB thread pool, its
+(``python tests/engine_checks.py NAME [ARGS]``, or several as ``many NAME[:ARG...] ...``; exit 0 = passed): OpenVINO's runtime (its TBB thread pool, its
 compiled models) then never lives in the long pytest process, so whatever it leaves behind cannot touch the
 tests after it."""
 from __future__ import annotations
@@ -117,6 +117,24 @@ def sweep(uri: str, out: str) -> None:
     assert diff <= 1e-3, diff
     assert any("runs in torch under --engine openvino" in n for n in ov_js["notes"])
     assert ov_js["runtime"]["forward_calls"] == ref_js["runtime"]["forward_calls"]
+
+
+def many(*specs: str) -> None:
+    """Several checks in this one process (``NAME[:ARG...]`` each, e.g. ``features:0 cache``), one OpenVINO import
+    for all: prints one ``RESULT {json}`` line mapping each spec to "ok" or its traceback; exit 1 if any failed."""
+    import traceback
+
+    results = {}
+    for spec in specs:
+        name, *args = spec.split(":")
+        try:
+            globals()[name](*args)
+            results[spec] = "ok"
+        except Exception:  # noqa: BLE001 - reported per check to the test that asked for it
+            results[spec] = traceback.format_exc()
+    print("RESULT " + json.dumps(results))
+    if any(v != "ok" for v in results.values()):
+        sys.exit(1)
 
 
 if __name__ == "__main__":

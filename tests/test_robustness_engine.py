@@ -3,7 +3,8 @@ rounding, bf16 close), the feature cache wraps it unchanged and detaching restor
 in torch with a note, and on the smoke sweep the robustness numbers equal torch's; an unknown engine or a missing
 OpenVINO is one line.
 
-The checks that run OpenVINO are in ``engine_checks.py``, each in a child process (its docstring says why)."""
+The checks that run OpenVINO are in ``engine_checks.py``, in child processes (its docstring says why): the unit
+checks together in one, the smoke-sweep check in its own."""
 from __future__ import annotations
 
 import subprocess
@@ -23,17 +24,37 @@ def _check(name: str, *args: str) -> None:
     assert proc.returncode == 0, f"{name} failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
 
 
+UNIT_CHECKS = ["features:0", "features:1", "cache", "unet"]
+
+
+@pytest.fixture(scope="module")
+def unit_checks() -> dict:
+    """The unit checks in one child process (one torch + OpenVINO start-up instead of four): spec -> "ok" or
+    the check's traceback."""
+    import json
+
+    proc = subprocess.run([sys.executable, str(CHECKS), "many", *UNIT_CHECKS], capture_output=True, text=True,
+                          timeout=600)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert lines, f"the checks crashed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def _unit(results: dict, spec: str) -> None:
+    assert results[spec] == "ok", f"{spec} failed:\n{results[spec]}"
+
+
 @pytest.mark.parametrize("resize", ["0", "1"])
-def test_openvino_encoder_gives_torch_features(resize):
-    _check("features", resize)
+def test_openvino_encoder_gives_torch_features(resize, unit_checks):
+    _unit(unit_checks, f"features:{resize}")
 
 
-def test_feature_cache_wraps_the_openvino_encoder_and_detach_restores_the_net():
-    _check("cache")
+def test_feature_cache_wraps_the_openvino_encoder_and_detach_restores_the_net(unit_checks):
+    _unit(unit_checks, "cache")
 
 
-def test_unet_stays_in_torch_with_a_note():
-    _check("unet")
+def test_unet_stays_in_torch_with_a_note(unit_checks):
+    _unit(unit_checks, "unet")
 
 
 def test_openvino_engine_on_the_smoke_sweep(smoke_sweep, tmp_path):
