@@ -51,3 +51,20 @@ def smoke_sweep(tmp_path_factory) -> dict:
     parents = client.search_runs(exps, "tags.`bevbench.sweep` = '1'")
     assert len(parents) == 1
     return {"data": data, "uri": uri, "runs": runs, "parent": parents[0].info.run_id}
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (README: ``-n 2``) each worker process gets one torch / OpenMP thread: two workers on a
+    2-core box with two threads each oversubscribe the cores and OpenMP's spin-wait makes that several times slower."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ["OMP_NUM_THREADS"] = "1"
+        os.environ["MKL_NUM_THREADS"] = "1"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``--dist loadgroup``) a test file's tests run on one worker, so its module-scoped
+    fixtures are built once, not once per worker; the tests on the shared smoke sweep, from whatever file, run
+    together on one worker, so the sweep is built once per session."""
+    for item in items:
+        uses_sweep = "smoke_sweep" in getattr(item, "fixturenames", ())
+        item.add_marker(pytest.mark.xdist_group("smoke_sweep" if uses_sweep else item.nodeid.split("::")[0]))
