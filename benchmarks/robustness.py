@@ -2,7 +2,8 @@
 
     python benchmarks/robustness.py [--preset quick] [--frames 16] [--project-frames 300] \\
         [--workers 2] [--threads 1] [--corruptions NAME ...] [--no-fold] [--precision bf16-mixed] [--devices N] \\
-        [--engine openvino] [--baseline | --baseline-torch] --out reports/benchmarks/robustness.json
+        [--engine openvino] [--encoder-batch N] [--baseline | --baseline-torch | --baseline-whole-batch] \\
+        --out reports/benchmarks/robustness.json
 
 The six study models of the preset (``sweep.grid``: CVT 3/4 cameras and UNet 4 cameras, focal and L1) are built
 with random weights: the cost of a forward pass does not depend on the weights, so this measures what a
@@ -17,10 +18,12 @@ JSON keys: ``wall_s`` and ``cpu_s`` (main process + loader workers) of the run, 
 ``meets_target``; ``passes`` (model seconds per pass), ``forward_calls``, ``backbone_cache`` hit counts, the
 machine (cores, load average before and after: other processes make the figures pessimistic).
 
-``--no-fold``, ``--precision``, ``--engine`` and ``--devices`` choose the fast path's options as ``bevbench
-robustness`` does (default: folded BatchNorms, fp32, torch, 1 process). ``--baseline`` first runs the baseline (no
-fold, fp32, torch, 1 process) in the same process on the same data, then the chosen path, and writes both
-(``baseline``, ``fast``); ``--baseline-torch`` makes the baseline the chosen path on ``--engine torch``; either way with
+``--no-fold``, ``--precision``, ``--engine``, ``--encoder-batch`` and ``--devices`` choose the fast path's options as
+``bevbench robustness`` does (default: folded BatchNorms, fp32, torch, 8 images per backbone call, 1 process).
+``--baseline`` first runs the baseline (no fold, fp32, torch, the whole batch per backbone call, 1 process) in the
+same process on the same data, then the chosen path, and writes both (``baseline``, ``fast``); ``--baseline-torch``
+makes the baseline the chosen path on ``--engine torch``, ``--baseline-whole-batch`` the chosen path with
+``--encoder-batch 0``; either way with
 ``speedup_wall`` / ``speedup_cpu`` and ``max_iou_diff`` (the largest IoU difference of any model, corruption,
 severity and channel between the two: the price of the fast path's numerics).
 """
@@ -59,7 +62,8 @@ def _models(preset: str):
     return models
 
 
-def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine: str = "torch") -> tuple[dict, object]:
+def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine: str = "torch",
+            encoder_batch: int = 0) -> tuple[dict, object]:
     """One timed run of the catalogue; returns its figures and the result rows."""
     import torch
 
@@ -68,7 +72,8 @@ def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine
     t0 = time.perf_counter()
     models = _models(args.preset)
     build_s = time.perf_counter() - t0
-    kw = dict(frames=args.frames, batch_size=args.batch_size, fold=fold, precision=precision, engine=engine)
+    kw = dict(frames=args.frames, batch_size=args.batch_size, fold=fold, precision=precision, engine=engine,
+              encoder_batch=encoder_batch)
     if devices > 1:
         from bevbench.robustness.parallel import evaluate_parallel
 
@@ -79,7 +84,7 @@ def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine
     per_frame = (rt["wall_s"] - rt["setup_s"]) / n
     projected = rt["setup_s"] + per_frame * args.project_frames
     out = {
-        "fold": fold, "precision": precision, "devices": devices, "engine": engine,
+        "fold": fold, "precision": precision, "devices": devices, "engine": engine, "encoder_batch": encoder_batch,
         "engine_setup_s": round(rt.get("engine_setup_s", 0.0), 2),
         "frames": n,
         "models": [m.label for m in models],
@@ -132,9 +137,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"])
     ap.add_argument("--devices", type=int, default=1)
     ap.add_argument("--engine", default="torch", choices=["torch", "openvino"])
-    ap.add_argument("--baseline", action="store_true", help="also run the baseline (no fold, fp32, 1 process) first and compare")
-    ap.add_argument("--baseline-torch", action="store_true",
-                    help="the baseline is the chosen path with --engine torch (same fold, precision, devices): what the engine buys")
+    ap.add_argument("--encoder-batch", type=int, default=8, help="images per CVT backbone call (default 8, as the command; 0: all)")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--baseline", action="store_true",
+                       help="also run the baseline (no fold, fp32, torch, whole batch per backbone call, 1 process) first and compare")
+    which.add_argument("--baseline-torch", action="store_true",
+                       help="the baseline is the chosen path with --engine torch (same fold, precision, devices): what the engine buys")
+    which.add_argument("--baseline-whole-batch", action="store_true",
+                       help="the baseline is the chosen path with --encoder-batch 0: what capping the backbone's batch buys")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
@@ -154,13 +164,19 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bevbench-robust-bench-") as tmp:
         per_route = math.ceil(args.frames / 2)
         data = write_synthetic_dataset(Path(tmp) / "data", [("Town02", 0), ("Town02", 1)], per_route, rig=base.rig, bev=base.bev)
+        chosen = dict(fold=not args.no_fold, precision=args.precision, devices=args.devices, engine=args.engine,
+                      encoder_batch=args.encoder_batch)
+        baseline = None
         if args.baseline_torch:
-            args.baseline = True
-            out["baseline"], rows_base = measure(args, data, sel, fold=not args.no_fold, precision=args.precision, devices=args.devices)
+            baseline = dict(chosen, engine="torch")
+        elif args.baseline_whole_batch:
+            baseline = dict(chosen, encoder_batch=0)
         elif args.baseline:
-            out["baseline"], rows_base = measure(args, data, sel, fold=False, precision="32-true", devices=1)
-        fast, rows = measure(args, data, sel, fold=not args.no_fold, precision=args.precision, devices=args.devices, engine=args.engine)
-    if args.baseline:
+            baseline = dict(fold=False, precision="32-true", devices=1)
+        if baseline is not None:
+            out["baseline"], rows_base = measure(args, data, sel, **baseline)
+        fast, rows = measure(args, data, sel, **chosen)
+    if baseline is not None:
         out["fast"] = fast
         b = out["baseline"]
         out["speedup_wall"] = round(b["wall_s"] / fast["wall_s"], 3)
@@ -174,9 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2, sort_keys=True) + "\n")
     keys = ("frames", "wall_s", "cpu_s", "per_frame_wall_s", "per_frame_cpu_s", "projected_wall_s", "meets_target")
-    for name in ("baseline", "fast") if args.baseline else ():
+    for name in ("baseline", "fast") if baseline is not None else ():
         print(name, json.dumps({k: out[name][k] for k in keys}))
-    if args.baseline:
+    if baseline is not None:
         print(json.dumps({k: out[k] for k in ("speedup_wall", "speedup_cpu", "speedup_per_frame_wall", "max_iou_diff")}))
     else:
         print(json.dumps({k: out[k] for k in keys}))

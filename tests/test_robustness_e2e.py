@@ -112,6 +112,7 @@ def test_report_md_gains_a_robustness_section(robust):
     (["--severities", "4"], "severity 4 out of range"),
     (["--camera", "roof"], "unknown camera 'roof'"),
     (["--scene", "night=/no/such/dir"], "not a bevbench dataset"),
+    (["--encoder-batch", "-1"], "--encoder-batch"),
 ])
 def test_bad_input_is_one_line_and_exit_2(extra, needle, smoke_sweep, tmp_path, capsys):
     argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(tmp_path), "--no-log",

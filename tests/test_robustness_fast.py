@@ -1,5 +1,6 @@
-"""The fast path of the robustness pass: BatchNorm folding gives the same logits, bf16 autocast stays close to
-fp32, and the models split over 2 CPU processes give the same robustness.json numbers as one process."""
+"""The fast path of the robustness pass: BatchNorm folding gives the same logits, the backbone in chunks the same
+features, bf16 autocast stays close to fp32, and the models split over 2 CPU processes give the same
+robustness.json numbers as one process."""
 from __future__ import annotations
 
 import copy
@@ -78,15 +79,60 @@ def test_devices_2_and_bf16_on_the_smoke_sweep(smoke_sweep, tmp_path):
     assert _ious(two) == _ious(one)  # the same numbers from 2 processes
     assert two["results"] == one["results"] and two["summary"] == one["summary"]
     assert two["runtime"]["forward_calls"] == one["runtime"]["forward_calls"]
-    unfolded = _robustness(smoke_sweep, tmp_path / "unfolded", "--no-fold")
+    assert one["runtime"]["encoder_batch"] == 8  # the default; 2 frames x 4 cameras fit one call
+    unfolded = _robustness(smoke_sweep, tmp_path / "unfolded", "--no-fold", "--encoder-batch", "3")  # 8 images: 3 + 3 + 2
     bf16 = _robustness(smoke_sweep, tmp_path / "bf16", "--precision", "bf16-mixed")
     assert not unfolded["runtime"]["fold"] and bf16["runtime"]["precision"] == "bf16-mixed"
+    assert unfolded["runtime"]["encoder_batch"] == 3
     ref = _ious(one)
     for other, tol in ((unfolded, 1e-3), (bf16, 0.05)):
         got = _ious(other)
         assert got.keys() == ref.keys()
         diff = max(abs(got[k][c] - ref[k][c]) for k in ref for c in ref[k] if ref[k][c] == ref[k][c])
         assert diff <= tol, diff
+
+
+def test_encoder_batch_calls_the_backbone_in_chunks_with_the_same_features(one_torch_thread):
+    from synthetic_batch import synthetic_batch
+
+    from bevbench.robustness.cache import attach
+    from bevbench.robustness.engine import ChunkedEncoder, apply_engine, check_encoder_batch, detach
+
+    module = _module("cvt")
+    fold_batchnorm(module)
+    net = module.net
+    batch = synthetic_batch(resolve("smoke"), 4, 3, seed=2)  # 3 frames x 4 cameras = 12 images
+    images = batch["images"].flatten(0, 1)
+    sizes = []
+
+    def spy(x):
+        sizes.append(x.shape[0])
+        return net.encode_images(x)
+
+    with torch.inference_mode():
+        whole = net.encode_images(images)
+        ref = net(batch)
+        chunked = ChunkedEncoder(spy, 5)(images)
+        assert sizes == [5, 5, 2]
+        assert [f.shape for f in chunked] == [f.shape for f in whole]
+        assert max((a - b).abs().max().item() for a, b in zip(chunked, whole)) < 1e-5
+        assert apply_engine("cvt", net, "torch", "32-true", 1, encoder_batch=5) is None
+        assert isinstance(net.__dict__["encode_images"], ChunkedEncoder)
+        cache = attach(net)
+        cache.enabled = True
+        assert (net(batch) - ref).abs().max().item() < 1e-4  # cache -> chunks -> the backbone
+        assert cache.misses == 12
+    detach(net)
+    assert "encode_images" not in net.__dict__  # the network's own method is back
+    unet = _module("unet").net
+    assert apply_engine("unet", unet, "torch", "32-true", 1, encoder_batch=5) is None and "encode_images" not in unet.__dict__
+    assert check_encoder_batch(0) == 0 and check_encoder_batch(8) == 8
+    from bevbench.errors import BevbenchError
+
+    with pytest.raises(BevbenchError, match="--encoder-batch"):
+        check_encoder_batch(-1)
+    with pytest.raises(ValueError):
+        ChunkedEncoder(spy, 0)
 
 
 def test_bad_precision_and_devices_are_user_errors():

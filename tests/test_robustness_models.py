@@ -13,7 +13,8 @@ from bevbench.data.synthetic import write_synthetic_dataset
 from bevbench.robustness import catalogue as cat
 from bevbench.robustness.cache import attach
 from bevbench.robustness.ops import apply_instance
-from bevbench.robustness.runner import LoadedModel, Pass, PassDataset, frame_subset, plan, probe
+from bevbench.robustness.loader import PassDataset, frame_subset
+from bevbench.robustness.runner import LoadedModel, Pass, plan, probe
 from bevbench.training.module import BevModule
 
 CAMS = ["left", "front", "right", "rear"]

@@ -38,6 +38,9 @@ def register(subparsers) -> None:
                    help="what runs the CVTs' backbones: torch (default) or openvino (OpenVINO Runtime, pip install "
                    "'bevbench[openvino]'; 1.6x less backbone time in fp32 with features equal to 3e-8, 1.8x in bf16; "
                    "docs/robustness.md, Speed)")
+    p.add_argument("--encoder-batch", type=int, default=8, metavar="N",
+                   help="images per call of a CVT's backbone, either engine (default 8; 0 = all images of a batch at "
+                   "once): the same features, 1.3-1.4x less backbone time than 32 images per call at the quick preset")
     p.add_argument("--devices", type=int, default=1, metavar="N",
                    help="split the models over N CPU processes (Lightning Fabric ddp_spawn; default 1); --workers are shared out")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
@@ -68,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         precision=args.precision,
         devices=args.devices,
         engine=args.engine,
+        encoder_batch=args.encoder_batch,
     )
     for model, s in result.summary.items():
         print(f"{model:>16}: clean mIoU {s['clean_mean_iou']:.3f}  mRR {s['mrr']:.3f}  worst {s['worst'] or '-'} ({s['worst_rr']:.2f})")

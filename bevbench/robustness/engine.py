@@ -10,6 +10,14 @@
   87 ms/frame in torch with features equal to 3e-8; bf16 31 vs 51-61 ms/frame under torch's autocast, features
   within 4e-4 of fp32 (docs/robustness.md, Speed). Conversion takes about 5 s per model.
 
+``encoder_batch`` (``--encoder-batch``, default 8; either engine): the CVT's encoder runs on at most that many
+images per call, the rest of the network on the whole batch. A batch of 8 frames of 4 cameras is 32 images, and
+their EfficientNet activations (the expanded MBConv stages) no longer fit the caches: on the quick preset's
+backbone (1 thread) 8 images per call cost torch 64.6 instead of 84.8 ms/frame in fp32 and 43.3 instead of 57.0
+in bf16, OpenVINO bf16 26.9 instead of 37.3, while the cross-view attention and the decoder are cheapest on the
+whole batch (docs/robustness.md, Speed). Each image's features depend on that image alone (eval mode), so the
+outputs are those of one call to float rounding. 0 = all images of a batch in one call.
+
 The UNet runs in torch whatever the engine (it has no per-image encoder, and its whole network in OpenVINO
 was slower than torch bf16 here: 42 vs 28 ms/frame); the run's notes say so. The converted encoder is an
 instance attribute of the network (``net.encode_images``), so the feature cache
@@ -82,24 +90,51 @@ class OpenVinoEncoder:
         return [torch.from_numpy(res[o]) for o in self.compiled.outputs]  # list of [M,C_s,H_s,W_s]
 
 
-def apply_engine(label: str, net, engine: str, precision: str, threads: int) -> str | None:
-    """Run ``net``'s image encoder on ``engine`` (in place); returns a note for the run when the engine does not
-    apply to this network (None otherwise)."""
+class ChunkedEncoder:
+    """``[M,3,H,W] -> list of [M,C_s,H_s,W_s]`` by calling ``inner`` on at most ``chunk`` images at a time and
+    concatenating its outputs per scale (module docstring: ``encoder_batch``)."""
+
+    def __init__(self, inner, chunk: int):
+        if chunk <= 0:
+            raise ValueError(f"chunk must be > 0, got {chunk}")
+        self.inner, self.chunk = inner, int(chunk)
+
+    def __call__(self, x: torch.Tensor) -> list[torch.Tensor]:
+        if x.shape[0] <= self.chunk:
+            return self.inner(x)
+        parts = [self.inner(x[i:i + self.chunk]) for i in range(0, x.shape[0], self.chunk)]  # each a list of [m,C_s,H_s,W_s]
+        return [torch.cat(scale) for scale in zip(*parts)]  # list of [M,C_s,H_s,W_s]
+
+
+def check_encoder_batch(n: int) -> int:
+    """``--encoder-batch``: images per encoder call, >= 0 (0 = the whole batch)."""
+    if int(n) != n or n < 0:
+        raise BevbenchError(f"must be an integer >= 0 (0 = all images of a batch at once), got {n}", field="--encoder-batch")
+    return int(n)
+
+
+def apply_engine(label: str, net, engine: str, precision: str, threads: int, encoder_batch: int = 0) -> str | None:
+    """Run ``net``'s image encoder on ``engine``, on at most ``encoder_batch`` images per call (> 0), in place;
+    returns a note for the run when the engine does not apply to this network (None otherwise)."""
     from bevbench.models.cvt import CrossViewTransformer
 
-    if engine == "torch":
-        return None
     if not isinstance(net, CrossViewTransformer):
+        if engine == "torch":
+            return None
         return f"{label}: runs in torch under --engine {engine} (no per-image encoder; the whole UNet in OpenVINO was slower than torch)"
-    net.encode_images = OpenVinoEncoder(net, precision, threads)
+    if engine == "openvino":
+        net.encode_images = OpenVinoEncoder(net, precision, threads)
+    if encoder_batch > 0:
+        net.encode_images = ChunkedEncoder(net.encode_images, encoder_batch)
     return None
 
 
 def detach(net) -> None:
     """Undo :func:`apply_engine` and :func:`bevbench.robustness.cache.attach` on ``net``: the instance attribute
-    ``encode_images`` (a feature cache, an OpenVINO encoder, or a cache around one) is removed, so the network's
-    own method is back, and an OpenVINO encoder is closed."""
+    ``encode_images`` (a feature cache around a chunked encoder around an OpenVINO encoder, or any part of that
+    chain) is removed, so the network's own method is back, and an OpenVINO encoder is closed."""
     enc = net.__dict__.pop("encode_images", None)
-    inner = getattr(enc, "inner", enc)  # a FeatureCache wraps the encoder
-    if isinstance(inner, OpenVinoEncoder):
-        inner.close()
+    while enc is not None:
+        if isinstance(enc, OpenVinoEncoder):
+            enc.close()
+        enc = getattr(enc, "inner", None)  # FeatureCache and ChunkedEncoder wrap the next encoder as .inner

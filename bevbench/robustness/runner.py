@@ -7,7 +7,7 @@ One loader walks the frames once per *pass*; each batch is fed to every model (e
   :class:`~bevbench.robustness.cache.FeatureCache` reuses the backbone features of unchanged and black images,
   so these instances cost little more than the network after the backbone.
 * **one pass per image corruption and severity**: the albumentations corruption is applied in the loader
-  workers (:class:`~bevbench.robustness.ops.ImageCorruptor`), the same corrupted frames for every model.
+  workers (:class:`~bevbench.robustness.loader.PassDataset`), the same corrupted frames for every model.
 * **one pass per rendered scene shift**: the same frames from the re-rendered dataset.
 
 Before the passes each model is probed on one batch: a model whose output does not change when K and E are
@@ -23,8 +23,9 @@ loader reads the union of the models' channels once (:func:`~bevbench.robustness
 Speed options (docs/robustness.md, Speed): ``fold`` folds each model's BatchNorms into the convolutions before
 anything runs (:func:`bevbench.models.fold.fold_batchnorm`, same logits to 1e-4), ``precision="bf16-mixed"``
 runs every forward under ``torch.autocast("cpu", torch.bfloat16)``, ``engine="openvino"`` runs the CVTs'
-backbones in OpenVINO Runtime (:mod:`bevbench.robustness.engine`), and ``devices`` > 1 splits the models over
-that many CPU processes (:mod:`bevbench.robustness.parallel`).
+backbones in OpenVINO Runtime (:mod:`bevbench.robustness.engine`), ``encoder_batch`` (default 8) caps the images
+per backbone call (either engine; same module), and ``devices`` > 1 splits the models over that many CPU
+processes (:mod:`bevbench.robustness.parallel`).
 """
 from __future__ import annotations
 
@@ -38,7 +39,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 import torch
 
@@ -47,8 +47,9 @@ from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
 from bevbench.robustness.cache import FeatureCache, attach
 from bevbench.robustness.channels import check_stored_channels, union_channels
-from bevbench.robustness.engine import apply_engine, check_engine, detach
-from bevbench.robustness.ops import ImageCorruptor, apply_instance, translation_error, yaw_error
+from bevbench.robustness.engine import apply_engine, check_encoder_batch, check_engine, detach
+from bevbench.robustness.loader import PassDataset, collate_passes, frame_ids, frame_subset, worker_init
+from bevbench.robustness.ops import apply_instance, translation_error, yaw_error
 
 log = logging.getLogger(__name__)
 
@@ -157,55 +158,6 @@ def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
     return out
 
 
-class PassDataset(torch.utils.data.Dataset):
-    """``dataset[(pass, i)]``: frame ``i`` of the pass's dataset (raw uint8), with the pass's image corruption
-    applied here, i.e. in the loader worker."""
-
-    def __init__(self, bases: list, passes: list[Pass], cameras: list[str], seed: int):
-        self.bases, self.cameras = bases, list(cameras)
-        self._data = [p.data for p in passes]
-        self.corruptors = [ImageCorruptor(p.corruption, p.severity, seed) if p.kind == "image" else None for p in passes]
-
-    def __len__(self) -> int:
-        return len(self.bases[0])
-
-    def __getitem__(self, key: tuple[int, int]) -> dict[str, Any]:
-        p, i = key
-        sample = self.bases[self._data[p]][i]
-        corrupt = self.corruptors[p]
-        if corrupt is not None:
-            imgs = corrupt(sample["images"].numpy(), self.cameras, sample["town"], sample["route"], sample["frame"])
-            sample["images"] = torch.from_numpy(imgs)
-        sample["pass"] = p
-        return sample
-
-
-def _collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    from bevbench.data.dataset import collate_batch
-
-    batch = collate_batch(samples)
-    batch["pass"] = [s["pass"] for s in samples]
-    return batch
-
-
-def _worker_init(_: int) -> None:
-    import cv2
-
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
-
-
-def frame_subset(n_total: int, frames: int) -> np.ndarray:
-    """Indices of ``frames`` frames evenly spaced over ``n_total`` (all when ``frames`` is 0 or too many)."""
-    if frames <= 0 or frames >= n_total:
-        return np.arange(n_total)
-    return np.unique(np.round(np.linspace(0, n_total - 1, frames)).astype(int))
-
-
-def _frame_ids(ds) -> list[tuple[str, int, int]]:
-    return [(r.town, r.route_id, int(f)) for r in ds.routes for f in r.frames]
-
-
 # ----------------------------------------------------------------------------------------------- probing
 def _model_batch(batch: dict[str, Any], m: LoadedModel) -> dict[str, Any]:
     idx = torch.tensor(m.index)
@@ -274,10 +226,12 @@ def evaluate_models(
     fold: bool = True,
     precision: str = "32-true",
     engine: str = "torch",
+    encoder_batch: int = 8,
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
     BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast, ``engine``
-    "openvino" runs the CVTs' image encoders in OpenVINO (:mod:`bevbench.robustness.engine`, in place).
+    "openvino" runs the CVTs' image encoders in OpenVINO, on at most ``encoder_batch`` images per call (> 0;
+:mod:`bevbench.robustness.engine`, in place).
 
     Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
     """
@@ -295,6 +249,7 @@ def evaluate_models(
         raise BevbenchError(f"must be >= 0, got {frames}", field="--frames")
     precision = check_precision(precision)
     engine = check_engine(engine)
+    encoder_batch = check_encoder_batch(encoder_batch)
     if batch_size <= 0 or workers < 0:
         raise BevbenchError(f"batch size must be > 0 and workers >= 0, got {batch_size}, {workers}", field="--batch-size/--workers")
     t_wall, t_cpu = time.perf_counter(), time.process_time()
@@ -318,15 +273,15 @@ def evaluate_models(
     cfg.bev.channels = channels
     base = BevDataModule(cfg, data).split_dataset(spec, field="--town")
     subset = frame_subset(len(base), int(frames))
-    all_ids = _frame_ids(base)
+    all_ids = frame_ids(base)
     ids = [all_ids[i] for i in subset]
 
     # probe each model on one batch, then plan the passes and instances
-    sample = finalize_batch(_collate([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]]))
+    sample = finalize_batch(collate_passes([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]]))
     folded = {m.label: fold_batchnorm(m.module.eval()) if fold else 0 for m in models}
     t_engine = time.perf_counter()
     for m in models:
-        note = apply_engine(m.label, m.module.net, engine, precision, torch.get_num_threads())
+        note = apply_engine(m.label, m.module.net, engine, precision, torch.get_num_threads(), encoder_batch)
         if note:
             notes.append(note)
     engine_s = time.perf_counter() - t_engine
@@ -341,7 +296,7 @@ def evaluate_models(
             raise BevbenchError("not a bevbench dataset (no dataset.json)", path=folder, field=f"--scene {name}")
         check_stored_channels(models, folder, f"--scene {name}")
         ds = BevDataModule(cfg, folder).split_dataset(spec, field=f"--scene {name}")
-        sids = _frame_ids(ds)
+        sids = frame_ids(ds)
         if len(sids) != len(all_ids) or [sids[i] for i in subset] != ids:
             raise BevbenchError(f"its {town} frames differ from those of {data} (render it with the same preset, "
                                 "routes and frame counts)", path=folder, field=f"--scene {name}")
@@ -352,8 +307,8 @@ def evaluate_models(
     n = len(subset)
     batches = [[(p, int(i)) for i in range(a, min(a + batch_size, n))] for p in range(len(passes)) for a in range(0, n, batch_size)]
     loader = torch.utils.data.DataLoader(
-        dataset, batch_sampler=batches, num_workers=int(workers), collate_fn=_collate,
-        worker_init_fn=_worker_init if workers else None, prefetch_factor=2 if workers else None,
+        dataset, batch_sampler=batches, num_workers=int(workers), collate_fn=collate_passes,
+        worker_init_fn=worker_init if workers else None, prefetch_factor=2 if workers else None,
     )
     metrics: dict[tuple[str, cat.Instance], BevIoU] = {}
     for m in models:
@@ -427,6 +382,7 @@ def evaluate_models(
         "folded_batchnorms": folded,
         "precision": precision,
         "engine": engine,
+        "encoder_batch": encoder_batch,
         "engine_setup_s": round(engine_s, 3),
         "devices": 1,
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
@@ -457,12 +413,13 @@ def run_robustness(
     precision: str = "32-true",
     devices: int = 1,
     engine: str = "torch",
+    encoder_batch: int = 8,
 ) -> RobustnessResult:
     """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
     (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
     ``log_to_mlflow`` is False, log ``{town}-robust/...`` metrics on each child and the files on the parent.
     ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default). ``fold``,
-    ``precision``, ``engine`` and ``devices`` are the speed options (module docstring)."""
+    ``precision``, ``engine``, ``encoder_batch`` and ``devices`` are the speed options (module docstring)."""
     from bevbench.report.build import find_data_dir
     from bevbench.report.data import load_sweep
     from bevbench.robustness import outputs
@@ -471,6 +428,7 @@ def run_robustness(
     sel = selection or cat.make_selection()
     precision = check_precision(precision)
     engine = check_engine(engine)
+    encoder_batch = check_encoder_batch(encoder_batch)
     if engine != "torch":
         from bevbench.robustness.engine import require_openvino
 
@@ -491,7 +449,8 @@ def run_robustness(
     with tempfile.TemporaryDirectory(prefix="bevbench-robust-") as tmp:  # checkpoints: loaded into memory, then removed
         models = load_models(sweep, Path(tmp), notes)
     load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
-    kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision, engine=engine)
+    kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision, engine=engine,
+                  encoder_batch=encoder_batch)
     if devices > 1 and len(models) > 1:
         from bevbench.robustness.parallel import evaluate_parallel
 
