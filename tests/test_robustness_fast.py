@@ -135,6 +135,22 @@ def test_encoder_batch_calls_the_backbone_in_chunks_with_the_same_features(one_t
         ChunkedEncoder(spy, 0)
 
 
+def test_a_failed_run_leaves_the_networks_as_they_came(tmp_path, one_torch_thread):
+    from bevbench.data.synthetic import write_synthetic_dataset
+    from bevbench.errors import BevbenchError
+    from bevbench.robustness import catalogue as cat
+    from bevbench.robustness.runner import LoadedModel, evaluate_models
+
+    cfg = resolve("smoke")
+    data = write_synthetic_dataset(tmp_path / "data", [("Town02", 0)], 2, rig=cfg.rig, bev=cfg.bev)
+    module = _module("cvt")
+    models = [LoadedModel("cvt", "run", module, ["left", "front", "right", "rear"], 0.5)]
+    sel = cat.make_selection(["camera-crash", "night"], [1], scenes=[f"night={tmp_path / 'no-such-dir'}"])
+    with pytest.raises(BevbenchError, match="not a bevbench dataset"):  # raised after the engine and cache are on
+        evaluate_models(models, data, "Town02", sel, frames=2, workers=0, encoder_batch=3)
+    assert "encode_images" not in module.net.__dict__ and models[0].cache is None
+
+
 def test_bad_precision_and_devices_are_user_errors():
     from bevbench.errors import BevbenchError
     from bevbench.robustness.runner import check_precision

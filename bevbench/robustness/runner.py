@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import logging
 import resource
 import tempfile
@@ -212,6 +213,24 @@ def plan(models: list[LoadedModel], sel: cat.Selection) -> tuple[list[Pass], dic
 
 
 # ----------------------------------------------------------------------------------------------- main
+def _detached_after(fn):
+    """Decorator of :func:`evaluate_models`: whether it returns or raises (a bad ``--scene`` folder is found after
+    the engines are applied), every model's network is left as it came, without the feature cache or the engine
+    (:func:`~bevbench.robustness.engine.detach`: an OpenVINO encoder is closed), and ``LoadedModel.cache`` is None."""
+
+    @functools.wraps(fn)
+    def run(models: list[LoadedModel], *args, **kwargs):
+        try:
+            return fn(models, *args, **kwargs)
+        finally:
+            for m in models:
+                detach(m.module.net)
+                m.cache = None
+
+    return run
+
+
+@_detached_after
 def evaluate_models(
     models: list[LoadedModel],
     data: str | Path,
@@ -388,10 +407,7 @@ def evaluate_models(
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
         "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
     }
-    for m in models:  # the networks as they came (folded), without the cache or the engine
-        detach(m.module.net)
-        m.cache = None
-    return pd.DataFrame(rows), runtime, notes, n
+    return pd.DataFrame(rows), runtime, notes, n  # @_detached_after: the networks as they came (folded)
 
 
 def run_robustness(
