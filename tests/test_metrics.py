@@ -1,4 +1,4 @@
-"""IoU metrics: dataset-level torchmetrics wrapper, per-frame IoU (NaN for empty-vs-empty), the frame table, the
+"""IoU metrics: dataset-level IoU (equal to torchmetrics' Jaccard), per-frame IoU (NaN for empty-vs-empty), the frame table, the
 threshold-grid IoU curve and the IoU-maximising threshold selection."""
 from __future__ import annotations
 
@@ -42,6 +42,42 @@ def test_dataset_iou_is_pooled_over_batches():
     metric.reset()
     metric.update(target, target)
     assert all(float(v) == 1.0 for v in metric.compute().values())
+
+
+def test_dataset_iou_equals_torchmetrics_jaccard_to_the_bit():
+    from torchmetrics.classification import MultilabelJaccardIndex
+
+    ref = MultilabelJaccardIndex(num_labels=3, average=None, threshold=0.4)
+    metric = BevIoU(0.4)
+    g = torch.Generator().manual_seed(5)
+    for _ in range(3):  # counts past 2^24 per channel: float32 rounding has to match too
+        probs = torch.rand(12, 3, 768, 768, generator=g)
+        probs[:, 1] *= 0.3  # lane: few predictions
+        target = (torch.rand(12, 3, 768, 768, generator=g) > 0.7).float()
+        target[:, 2] = 0  # route: no positives ...
+        probs[:, 2] = torch.where(probs[:, 2] > 0.4, 0.0, probs[:, 2])  # ... and none predicted: union 0 -> 0
+        ref.update(probs, target.long())
+        metric.update(probs, target)
+    assert int(metric.tp.sum() + metric.fp.sum() + metric.fn.sum()) > 2**24
+    got = metric.compute()
+    want = ref.compute()  # [3]
+    assert [got[f"iou_{c}"].item() for c in ("road", "lane", "route")] == want.tolist() and want[2].item() == 0.0
+    assert got["iou_road"].dtype == want.dtype == torch.float32
+
+
+def test_dataset_iou_refuses_non_binary_targets_and_non_probabilities():
+    metric = BevIoU(0.5)
+    probs, target = _pair()
+    with pytest.raises(ValueError, match="0 or 1"):
+        metric.update(probs, target * 2)
+    with pytest.raises(ValueError, match=r"outside \[0, 1\]"):
+        metric.update(probs * 3 - 1, target)  # logits, not probabilities
+    bad = probs.clone()
+    bad[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        metric.update(bad, target)
+    with pytest.raises(ValueError, match=r"\[B,3,h,w\]"):
+        metric.update(probs[:, :2], target[:, :2])
 
 
 def test_per_frame_iou_matches_torchmetrics_per_frame():

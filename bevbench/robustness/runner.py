@@ -336,7 +336,7 @@ def evaluate_models(
                 if inst.applicable:
                     metrics[(m.label, inst)] = metric = BevIoU(m.threshold, m.channels)
                     # under --devices N each process has its own models: torchmetrics must not all-reduce the states
-                    metric.jaccard.distributed_available_fn = _never
+                    metric.distributed_available_fn = _never
     n_forward = 0
     with Progress(disable=not progress, transient=True) as bar, torch.inference_mode(), autocast(precision):
         task = bar.add_task(f"robustness {town}", total=len(batches))

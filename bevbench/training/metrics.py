@@ -1,8 +1,9 @@
 """IoU metrics: dataset-level per channel (torchmetrics) and per-frame per channel (for Table 1 / Figure 7).
 
-* Dataset level: :class:`BevIoU` wraps ``torchmetrics.classification.MultilabelJaccardIndex(num_labels=C,
-  average=None, threshold)``: intersections and unions are summed over every pixel of every frame of the split,
-  then divided once per channel. Logged as ``{split}/iou_<channel>`` for every channel of ``bev.channels``
+* Dataset level: :class:`BevIoU` (a torchmetrics ``Metric`` with explicit sum-reduced state, equal to
+  ``torchmetrics.classification.MultilabelJaccardIndex(num_labels=C, average=None, threshold)`` at a sixth of its
+  update cost): intersections and unions are summed over every pixel of every frame of the split, then divided
+  once per channel. Logged as ``{split}/iou_<channel>`` for every channel of ``bev.channels``
   (``{split}/iou_road``, ``{split}/iou_lane``, ``{split}/iou_route``, and ``iou_vehicle`` / ``iou_pedestrian``).
 * Per frame: :func:`per_frame_iou` divides each frame's own intersection by its own union. A frame whose
   channel is empty in both target and prediction (union 0) has an **undefined IoU: NaN**, so that averages over
@@ -18,9 +19,7 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 import torch
-from torch import nn
 from torchmetrics import Metric
-from torchmetrics.classification import MultilabelJaccardIndex
 
 from bevbench.data.format import CHANNELS
 
@@ -33,25 +32,52 @@ def frame_columns(channels=CHANNELS) -> tuple[str, ...]:
     return ("town", "route", "frame", "segment") + tuple(f"iou_{c}" for c in channels)
 
 
-class BevIoU(nn.Module):
-    """Dataset-level IoU per channel over BEV predictions ``[B,C,h,w]`` (probabilities) and targets {0,1}."""
+class BevIoU(Metric):
+    """Dataset-level IoU per channel over BEV predictions ``[B,C,h,w]`` (probabilities) and targets {0,1}.
+
+    State: per channel the int64 pixel counts ``tp``, ``fp``, ``fn`` of ``prob > threshold`` against the target,
+    summed over batches and, under DDP, over processes. ``compute()`` is torchmetrics'
+    ``MultilabelJaccardIndex(num_labels=C, average=None, threshold)`` to the bit (same float32 arithmetic,
+    ``tp / (tp + fp + fn)`` and 0 where the union is empty; test), which this class wrapped before: that one
+    checks its inputs with ``torch.unique`` and builds a confusion matrix with ``bincount`` on every update: 32 ms
+    per batch of 8 frames at 3 x 192 x 192 on one CPU thread against 5 ms here (``benchmarks/metrics.py``), and the
+    robustness command makes about 330 updates per batch (one per model, instance and pass of the quick sweep's
+    catalogue): about 1.1 CPU-s per frame saved. Inputs are checked here too, cheaply: probabilities outside
+    [0, 1] (NaN included; torchmetrics would have applied a sigmoid to the whole batch) and targets other than 0
+    and 1 raise ``ValueError``.
+    """
+
+    full_state_update = False
 
     def __init__(self, threshold: float = 0.5, channels=CHANNELS):
         super().__init__()
         self.channels = tuple(channels)
-        self.jaccard = MultilabelJaccardIndex(num_labels=len(self.channels), average=None, threshold=threshold)
+        self.threshold = float(threshold)
+        for name in ("tp", "fp", "fn"):
+            self.add_state(name, torch.zeros(len(self.channels), dtype=torch.int64), dist_reduce_fx="sum")
 
     def update(self, probs: torch.Tensor, target: torch.Tensor) -> None:
         """Accumulate one batch: probs ``[B,C,h,w]`` in [0,1], target ``[B,C,h,w]`` {0,1}."""
-        self.jaccard.update(probs.detach().float(), target.detach().to(torch.int64))
+        probs, target = probs.detach().float(), target.detach()
+        if probs.shape != target.shape or probs.shape[1] != len(self.channels):
+            raise ValueError(f"probs {tuple(probs.shape)} and target {tuple(target.shape)} must both be [B,{len(self.channels)},h,w]")
+        if not bool(((probs >= 0) & (probs <= 1)).all()):
+            raise ValueError("BEV probabilities outside [0, 1] (or NaN)")
+        tgt = target == 1  # [B,C,h,w] bool
+        if bool((tgt != (target != 0)).any()):
+            raise ValueError("BEV targets must be 0 or 1")
+        pred = probs > self.threshold  # [B,C,h,w] bool
+        tp = (pred & tgt).sum(dim=(0, 2, 3))  # [C]
+        self.tp += tp
+        self.fp += pred.sum(dim=(0, 2, 3)) - tp
+        self.fn += tgt.sum(dim=(0, 2, 3)) - tp
 
     def compute(self) -> dict[str, torch.Tensor]:
-        """``{"iou_road": t, "iou_lane": t, "iou_route": t, ...}`` (0-d tensors, one per channel) since ``reset``."""
-        values = self.jaccard.compute()  # [C]
+        """``{"iou_road": t, "iou_lane": t, "iou_route": t, ...}`` (0-d float32 tensors, one per channel) since ``reset``."""
+        tp, fp, fn = self.tp.float(), self.fp.float(), self.fn.float()  # float32 first, as torchmetrics' confmat.float()
+        union = tp + fp + fn  # [C]
+        values = torch.where(union != 0, tp / union, torch.zeros((), dtype=tp.dtype))  # [C]
         return {f"iou_{c}": values[i] for i, c in enumerate(self.channels)}
-
-    def reset(self) -> None:
-        self.jaccard.reset()
 
 
 class ThresholdGridIoU(Metric):
