@@ -249,8 +249,8 @@ def evaluate_models(
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
     BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast, ``engine``
-    "openvino" runs the CVTs' image encoders in OpenVINO, on at most ``encoder_batch`` images per call (> 0;
-:mod:`bevbench.robustness.engine`, in place).
+    "openvino" runs the CVTs' image encoders in OpenVINO, and with ``encoder_batch`` > 0 (either engine) they run
+    on at most that many images per call (:mod:`bevbench.robustness.engine`, in place, undone at the end).
 
     Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
     """

@@ -43,9 +43,9 @@ class BevIoU(Metric):
     per batch of 8 frames at 3 x 192 x 192 on one CPU thread against 5 ms here (``benchmarks/metrics.py``), and the
     robustness command makes about 330 updates per batch (one per model, instance and pass of the quick sweep's
     catalogue): 0.8 CPU-s per frame less for the whole catalogue (quick, 8 frames, one process, bf16, interleaved
-    with the old class in one process: 100.7 -> 93.7 and 113.1 -> 106.7 CPU-s, the same IoUs). Inputs are checked here too, cheaply: probabilities outside
-    [0, 1] (NaN included; torchmetrics would have applied a sigmoid to the whole batch) and targets other than 0
-    and 1 raise ``ValueError``.
+    with the old class in one process: 100.7 -> 93.7 and 113.1 -> 106.7 CPU-s, the same IoUs). Inputs are checked
+    here too, cheaply: probabilities outside [0, 1] (NaN included: a diverged training run stops here; torchmetrics
+    would have applied a sigmoid to the whole batch) and targets other than 0 and 1 raise ``ValueError``.
     """
 
     full_state_update = False
