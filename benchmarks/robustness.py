@@ -41,6 +41,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bevbench.robustness.engine import ENCODER_BATCH  # noqa: E402
+
 
 def _models(preset: str):
     """The six study models of the preset's sweep grid, random weights seeded 0 (fresh: folding is in place)."""
@@ -137,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"])
     ap.add_argument("--devices", type=int, default=1)
     ap.add_argument("--engine", default="torch", choices=["torch", "openvino"])
-    ap.add_argument("--encoder-batch", type=int, default=8, help="images per CVT backbone call (default 8, as the command; 0: all)")
+    ap.add_argument("--encoder-batch", type=int, default=ENCODER_BATCH,
+                    help=f"images per CVT backbone call (default {ENCODER_BATCH}, as the command; 0: all)")
     which = ap.add_mutually_exclusive_group()
     which.add_argument("--baseline", action="store_true",
                        help="also run the baseline (no fold, fp32, torch, whole batch per backbone call, 1 process) first and compare")

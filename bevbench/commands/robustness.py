@@ -6,6 +6,7 @@ import argparse
 
 def register(subparsers) -> None:
     from bevbench.robustness.catalogue import CATALOGUE, SCENES
+    from bevbench.robustness.engine import ENCODER_BATCH
 
     p = subparsers.add_parser(
         "robustness",
@@ -38,8 +39,8 @@ def register(subparsers) -> None:
                    help="what runs the CVTs' backbones: torch (default) or openvino (OpenVINO Runtime, pip install "
                    "'bevbench[openvino]'; 1.6x less backbone time in fp32 with features equal to 3e-8, 1.8x in bf16; "
                    "docs/robustness.md, Speed)")
-    p.add_argument("--encoder-batch", type=int, default=8, metavar="N",
-                   help="images per call of a CVT's backbone, either engine (default 8; 0 = all images of a batch at "
+    p.add_argument("--encoder-batch", type=int, default=ENCODER_BATCH, metavar="N",
+                   help=f"images per call of a CVT's backbone, either engine (default {ENCODER_BATCH}; 0 = all images of a batch at "
                    "once): the same features, 1.3-1.4x less backbone time than 32 images per call at the quick preset")
     p.add_argument("--devices", type=int, default=1, metavar="N",
                    help="split the models over N CPU processes (Lightning Fabric ddp_spawn; default 1); --workers are shared out")

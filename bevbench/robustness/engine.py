@@ -34,6 +34,8 @@ import torch
 from bevbench.errors import BevbenchError
 
 ENGINES = ("torch", "openvino")
+#: Default of ``--encoder-batch``: images per call of a CVT's image encoder (module docstring).
+ENCODER_BATCH = 8
 
 
 def check_engine(engine: str) -> str:

@@ -48,7 +48,7 @@ from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
 from bevbench.robustness.cache import FeatureCache, attach
 from bevbench.robustness.channels import check_stored_channels, union_channels
-from bevbench.robustness.engine import apply_engine, check_encoder_batch, check_engine, detach
+from bevbench.robustness.engine import ENCODER_BATCH, apply_engine, check_encoder_batch, check_engine, detach
 from bevbench.robustness.loader import PassDataset, collate_passes, frame_ids, frame_subset, worker_init
 from bevbench.robustness.ops import apply_instance, translation_error, yaw_error
 
@@ -245,7 +245,7 @@ def evaluate_models(
     fold: bool = True,
     precision: str = "32-true",
     engine: str = "torch",
-    encoder_batch: int = 8,
+    encoder_batch: int = ENCODER_BATCH,
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
     BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast, ``engine``
@@ -429,7 +429,7 @@ def run_robustness(
     precision: str = "32-true",
     devices: int = 1,
     engine: str = "torch",
-    encoder_batch: int = 8,
+    encoder_batch: int = ENCODER_BATCH,
 ) -> RobustnessResult:
     """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
     (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
