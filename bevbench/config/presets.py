@@ -1,15 +1,13 @@
 """Named presets and variants of :mod:`bevbench.config`: the study's sweep grid, the model and data variants
 (bundles of dotted-key deltas from the defaults) and the presets (``paper``, ``quick``, ``smoke``).
 
-Plain data plus :func:`variant_deltas`; :func:`bevbench.config.resolve` applies them. Everything here is
-re-exported by :mod:`bevbench.config` (import it from there).
+Plain data, importing nothing of bevbench: :func:`bevbench.config.overrides.resolve` applies them (and
+:func:`~bevbench.config.overrides.variant_deltas` expands a variant against the schema's defaults). Everything
+here is re-exported by :mod:`bevbench.config` (import it from there).
 """
 from __future__ import annotations
 
-import copy
 from typing import Any
-
-from bevbench.errors import unknown_name
 
 #: The study's grid (``bevbench sweep``): CVT {3, 4 cameras} x {focal, L1} and UNet 4 cameras x {focal, L1}.
 STUDY_GRID: list[dict[str, Any]] = [
@@ -52,23 +50,7 @@ DATA_VARIANTS: dict[str, dict[str, Any]] = {
 VARIANTS: dict[str, dict[str, dict[str, Any]]] = {VARIANT_KEY: MODEL_VARIANTS, DATA_VARIANT_KEY: DATA_VARIANTS}
 
 
-def variant_deltas(name: str, key: str = VARIANT_KEY) -> dict[str, Any]:
-    """Every key any variant of ``key`` (``model.variant`` | ``generate.variant``) sets, at variant ``name``'s
-    value (the default where ``name`` leaves it alone).
-
-    So applying a variant over a config that already has another one (a sweep entry) fully replaces it.
-    """
-    bundles = VARIANTS[key]
-    if name not in bundles:
-        raise unknown_name(key, name, list(bundles))
-    from bevbench.config import Config  # the defaults; config.py imports this module
-
-    defaults = Config().flat()
-    touched = sorted({k for deltas in bundles.values() for k in deltas})
-    return {**{k: copy.deepcopy(defaults[k]) for k in touched}, **copy.deepcopy(bundles[name])}
-
-
-# Preset deltas from the defaults (bevbench/config.py; the defaults are the paper protocol: the study's images,
+# Preset deltas from the defaults (bevbench/config/schema.py; the defaults are the paper protocol: the study's images,
 # architecture and schedule). A preset's ``model.variant`` picks a MODEL_VARIANTS bundle; its other keys apply on top of it.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {

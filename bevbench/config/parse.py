@@ -1,20 +1,16 @@
-"""Parsing and checking of :mod:`bevbench.config` values: dotted overrides (``--set key=value``, with the
-variants' bundles), route lists (``Town01:01-09,Town02:all``) and the BEV channel list.
+"""Parsing and checking of :mod:`bevbench.config` values: one dotted key's value (``--set key=value``, coerced to
+the field's type), route lists (``Town01:01-09,Town02:all``) and the BEV channel list.
 
-Everything here is re-exported by :mod:`bevbench.config` (import it from there).
+Works on any dataclass section and imports nothing of bevbench but its errors (the schema and the overrides
+build on it). Everything public here is re-exported by :mod:`bevbench.config` (import it from there).
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from bevbench.config_presets import VARIANTS, variant_deltas
 from bevbench.errors import BevbenchError
-
-if TYPE_CHECKING:
-    from bevbench.config import Config
 
 #: The study's BEV channels (always first, in this order) and the optional dynamic ones after them (in this
 #: order; bevbench/towns/actors.py DYNAMIC_CHANNELS).
@@ -93,32 +89,6 @@ def _set_field(section: Any, name: str, value: Any, key: str) -> None:
         valid = [f.name for f in dataclasses.fields(section)]
         raise BevbenchError(f"unknown config key; valid keys here: {', '.join(valid)}", field=key)
     setattr(section, name, _coerce(getattr(section, name), value, key))
-
-
-def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
-    """Set dotted keys (``"train.epochs": 3``) on a copy of ``cfg``; ``None`` values are ignored.
-
-    A ``model.variant`` key that changes the variant first applies the new variant's whole bundle
-    (:func:`variant_deltas`), then the other keys; naming the variant ``cfg`` already has changes nothing.
-    """
-    cfg = copy.deepcopy(cfg)
-    for vkey in VARIANTS:
-        section, _, name = vkey.partition(".")
-        if overrides.get(vkey) is not None and str(overrides[vkey]) != getattr(getattr(cfg, section), name):
-            overrides = {**variant_deltas(str(overrides[vkey]), vkey), **overrides}
-    for key, value in overrides.items():
-        if value is None:
-            continue
-        if key == "preset":
-            cfg.preset = value
-            continue
-        section_name, _, name = key.partition(".")
-        section = getattr(cfg, section_name, None)
-        if not name or section is None or not dataclasses.is_dataclass(section):
-            raise BevbenchError("unknown config key (expected section.key)", field=key)
-        _set_field(section, name, value, key)
-    cfg.bev.channels = validate_channels(cfg.bev.channels)
-    return cfg
 
 
 def parse_set_args(items: list[str] | None) -> dict[str, str]:

@@ -1,11 +1,8 @@
-"""One config system: nested dataclasses, named presets (``smoke``, ``quick``, ``paper``), dotted overrides.
+"""The schema of :mod:`bevbench.config`: one dataclass per section (owned by the subsystem it configures) and
+:class:`Config`, the full resolved config of a job (``to_dict`` / ``flat`` / ``to_json`` / ``from_dict``).
 
-``resolve(preset, overrides)`` gives the full :class:`Config` of a run; ``config.to_dict()`` is what every run
-logs to MLflow. Every CLI flag maps onto a dotted key (``train.epochs``, ``loader.batch_size`` ...), and
-``--set key=value`` reaches any key. Sections are owned by the subsystem they configure; add a field to a
-section with a default and, where a preset differs, in ``PRESETS`` (:mod:`bevbench.config_presets`, with the
-variants and the study's grid; the override, route-list and channel parsing is :mod:`bevbench.config_parse`;
-both are re-exported here).
+Add a field to a section with a default here and, where a preset differs, in ``PRESETS``
+(:mod:`bevbench.config.presets`). A new section is a dataclass here plus one field of :class:`Config`.
 """
 from __future__ import annotations
 
@@ -15,12 +12,9 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-# re-exported: the parsing helpers (config_parse.py) and the presets and variants (config_presets.py)
-from bevbench.config_parse import (OPTIONAL_CHANNELS, STUDY_CHANNELS, _set_field, apply_overrides,  # noqa: F401
-                                   parse_route_list, parse_set_args, per_channel, route_list_towns, validate_channels)
-from bevbench.config_presets import (DATA_VARIANT_KEY, DATA_VARIANTS, MODEL_VARIANTS, PRESETS, STUDY_GRID,  # noqa: F401
-                                     VARIANT_KEY, VARIANTS, variant_deltas)
-from bevbench.errors import BevbenchError, unknown_name
+from bevbench.config.parse import _set_field, validate_channels
+from bevbench.config.presets import STUDY_GRID
+from bevbench.errors import BevbenchError
 
 
 @dataclass
@@ -320,21 +314,3 @@ class Config:
                     _set_field(section, k, v, f"{key}.{k}")
         cfg.bev.channels = validate_channels(cfg.bev.channels)
         return cfg
-
-
-def resolve(preset: str = "paper", overrides: dict[str, Any] | None = None) -> Config:
-    """The full config: defaults, then the variants' deltas (``model.variant``, ``generate.variant``), then the
-    preset's other deltas, then ``overrides`` (dotted keys). Each variant is the one in ``overrides``, else the
-    preset's, else the default (``study``); explicit keys, the preset's or the user's, override the variants' values."""
-    if preset not in PRESETS:
-        raise unknown_name("preset", preset, list(PRESETS))
-    deltas, overrides = dict(PRESETS[preset]), dict(overrides or {})
-    cfg = Config(preset=preset)
-    for vkey in VARIANTS:
-        section, _, name = vkey.partition(".")
-        preset_variant, user_variant = deltas.pop(vkey, None), overrides.pop(vkey, None)
-        variant = next(v for v in (user_variant, preset_variant, getattr(getattr(Config(), section), name)) if v is not None)
-        cfg = apply_overrides(cfg, {vkey: variant})
-    cfg = apply_overrides(cfg, deltas)
-    return apply_overrides(cfg, overrides)
-
