@@ -7,14 +7,12 @@ grid of ``cfg.bev``. torch/timm are imported lazily.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 from bevbench.errors import BevbenchError, unknown_name
 
 if TYPE_CHECKING:  # pragma: no cover
     from torch import nn
-
-    from bevbench.config import BevConfig, ModelConfig
 
 #: Valid ``model.name`` values.
 MODELS = ("cvt", "unet")
@@ -35,7 +33,7 @@ def build_backbone(name: str = "efficientnet_b4", *, pretrained_file: str = "", 
     return _build(name, pretrained_file=pretrained_file, in_chans=in_chans, out_indices=out_indices)
 
 
-def _check(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int, image_size: tuple[int, int]) -> None:
+def _check(model_cfg: Any, bev_cfg: Any, n_cameras: int, image_size: tuple[int, int]) -> None:
     def positive_list(values, key: str) -> None:
         if not values or any(int(v) <= 0 for v in values):
             raise BevbenchError(f"needs a non-empty list of positive integers, got {values!r}", field=key)
@@ -74,7 +72,7 @@ def _check(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int, image
         raise BevbenchError("BEV grid size and resolution must be positive", field="bev.height")
 
 
-def build_model(model_cfg: "ModelConfig", bev_cfg: "BevConfig", n_cameras: int,
+def build_model(model_cfg: Any, bev_cfg: Any, n_cameras: int,
                 image_size: tuple[int, int]) -> "nn.Module":
     """The network named by ``model_cfg.name`` ("cvt" | "unet") for ``n_cameras`` images of ``image_size``
     = (H, W) pixels and the BEV grid of ``bev_cfg``. ``forward(batch) -> logits [B,C,h,w]``, C = ``len(bev_cfg.channels)``.
