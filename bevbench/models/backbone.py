@@ -18,8 +18,9 @@ index  stride  channels note
 
 Blocks after the deepest tap, ``conv_head``/``bn2`` and the classifier are removed with timm's
 ``prune_intermediate_layers`` (their parameters no longer exist), so a CVT tapping (2, 4) holds 1.33 M of the
-full model's 19.3 M parameters. Weights are random unless ``pretrained_file`` names a local timm state dict
-(``pretrained_cfg_overlay=dict(file=...)``); nothing is ever downloaded.
+full model's 19.3 M parameters. Weights (``pretrained`` = ``none`` | ``imagenet`` | a path, see
+:mod:`bevbench.models.pretrained`) are loaded into the *full* model, checked tensor by tensor, before the
+truncation; ``Backbone.weights`` says which (source, sha256, normalisation).
 """
 from __future__ import annotations
 
@@ -30,18 +31,21 @@ import torch
 from torch import nn
 
 from bevbench.errors import BevbenchError
+from bevbench.models.pretrained import Weights, load_weights, resolve_weights
 
 
 class Backbone(nn.Module):
     """Truncated timm model returning a list of feature maps, one per tap in ``out_indices``.
 
-    Attributes ``channels`` and ``reductions`` (strides w.r.t. the input, pixels) list each tap's output.
+    Attributes ``channels`` and ``reductions`` (strides w.r.t. the input, pixels) list each tap's output;
+    ``weights`` the :class:`~bevbench.models.pretrained.Weights` it was built with.
     ``forward(x [B,C,H,W]) -> [f_i [B, channels[i], ~H/reductions[i], ~W/reductions[i]], ...]``.
     """
 
-    def __init__(self, model: nn.Module, out_indices: Sequence[int]):
+    def __init__(self, model: nn.Module, out_indices: Sequence[int], weights: Weights | None = None):
         super().__init__()
         self.model = model
+        self.weights = weights  # what was loaded (for logging: weights.source, weights.sha256, mean/std)
         self.out_indices = list(out_indices)
         self.channels = [self._tap_channels(i) for i in self.out_indices]
         self.reductions = [self._tap_reduction(i) for i in self.out_indices]
@@ -74,15 +78,18 @@ class Backbone(nn.Module):
 def build_backbone(
     name: str = "efficientnet_b4",
     *,
+    pretrained: str | Path | Weights = "none",
     pretrained_file: str | Path = "",
     in_chans: int = 3,
     out_indices: Sequence[int] = (2, 4),
 ) -> Backbone:
     """timm ``name`` truncated after the deepest of ``out_indices`` (module docstring for the indexing).
 
-    ``pretrained_file``: local timm state dict (.pth / .safetensors) of the *full* model; empty -> random init.
-    With ``in_chans != 3`` timm adapts the pretrained stem (sums/repeats its RGB filters). A missing or
-    unreadable file, an unknown timm name or bad indices raise :class:`BevbenchError`.
+    ``pretrained``: ``none`` (random init) | ``imagenet`` | a path to a timm state dict of the *full* model, or
+    an already resolved :class:`Weights` (:func:`bevbench.models.pretrained.resolve_weights`).
+    ``pretrained_file``: the older keyword, a path (errors then name ``model.pretrained_file``).
+    With ``in_chans != 3`` the pretrained stem is adapted as timm does (repeats/scales its RGB filters).
+    A missing, unreadable or mismatched file, an unknown timm name or bad indices raise :class:`BevbenchError`.
     """
     import timm
 
@@ -91,28 +98,23 @@ def build_backbone(
     idx = sorted(set(int(i) for i in out_indices))
     if not idx or idx[0] < 0:
         raise BevbenchError(f"bad backbone taps {list(out_indices)}", field="model.backbone taps")
-    kwargs: dict = {"in_chans": int(in_chans)}
     if pretrained_file:
-        path = Path(pretrained_file).expanduser()
-        if not path.is_file():
-            raise BevbenchError("backbone weights file not found", path=path, field="model.pretrained_file")
-        kwargs.update(
-            pretrained=True,
-            # file only: blank the remote locations so timm can never fall back to a download
-            pretrained_cfg_overlay=dict(file=str(path), url="", hf_hub_id="", source=""),
-        )
-    try:
-        model = timm.create_model(name, **kwargs)
-    except (RuntimeError, KeyError, ValueError, OSError, EOFError) as exc:
-        if pretrained_file:
-            raise BevbenchError(f"cannot load backbone weights for {name}: {exc}", path=pretrained_file,
-                                field="model.pretrained_file") from exc
-        raise
+        if not isinstance(pretrained, Weights) and str(pretrained).strip().lower() not in ("", "none"):
+            raise BevbenchError("give pretrained or pretrained_file, not both", field="model.pretrained_file")
+        pretrained = pretrained_file
+        field = "model.pretrained_file"
+    else:
+        field = "model.pretrained"
+    weights = pretrained if isinstance(pretrained, Weights) else resolve_weights(name, pretrained, field=field)
+    if weights.backbone != name:
+        raise BevbenchError(f"weights resolved for {weights.backbone}, not {name}", field=field)
+    model = timm.create_model(name, pretrained=False, in_chans=int(in_chans))
     if not hasattr(model, "prune_intermediate_layers") or not hasattr(model, "blocks"):
         raise BevbenchError(f"backbone {name!r} is not an EfficientNet-style timm model", field="model.backbone")
     n_taps = len(model.blocks) + 1
     if idx[-1] >= n_taps:
         raise BevbenchError(f"backbone tap {idx[-1]} out of range 0..{n_taps - 1} for {name}",
                             field="model.backbone taps")
+    load_weights(model, weights)  # full model first, then truncation
     kept = model.prune_intermediate_layers(idx, prune_norm=True, prune_head=True, extra_blocks=True)
-    return Backbone(model, kept)
+    return Backbone(model, kept, weights)
