@@ -68,7 +68,7 @@ def test_train_flag_reaches_the_trainer(precision, data, tmp_path, monkeypatch):
 
 
 def test_sweep_flag_reaches_every_child(data, tmp_path, monkeypatch):
-    import bevbench.sweep as sweep
+    import bevbench.sweep.runner as sweep
 
     got = []
 
@@ -77,7 +77,7 @@ def test_sweep_flag_reaches_every_child(data, tmp_path, monkeypatch):
         raise Reached
 
     monkeypatch.setattr(sweep, "_default_fns", lambda: (fake_train, None))
-    monkeypatch.setattr("bevbench.sweep_tracking.PARENT_SETTLE_S", 0.0)
+    monkeypatch.setattr("bevbench.sweep.tracking.PARENT_SETTLE_S", 0.0)
     monkeypatch.chdir(tmp_path)
     with pytest.raises(Reached):
         main(["sweep", "--preset", "smoke", "--data", str(data), "--only", "unet-l1-4cam", "--precision", "16-mixed",

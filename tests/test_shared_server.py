@@ -76,7 +76,7 @@ def test_parent_creation_race_keeps_exactly_one(mlflow_server, monkeypatch):
     from mlflow import MlflowClient
     from mlflow.entities import ViewType
 
-    import bevbench.sweep_tracking as st
+    import bevbench.sweep.tracking as st
 
     uri, key = mlflow_server["uri"], "race0123456789ab"
     exp_id = MlflowClient(uri).create_experiment("race")

@@ -94,7 +94,7 @@ def fake_evaluate(run_id, data_dir, spec_or_town, *, tracking_uri=None, split_na
 @pytest.fixture(autouse=True)
 def no_parent_settle(monkeypatch):
     """One process per test here: no rival parent candidate can appear, so skip the creation race's settle wait."""
-    monkeypatch.setattr("bevbench.sweep_tracking.PARENT_SETTLE_S", 0.0)
+    monkeypatch.setattr("bevbench.sweep.tracking.PARENT_SETTLE_S", 0.0)
 
 
 @pytest.fixture()

@@ -19,6 +19,8 @@ import json
 import time
 from typing import Any
 
+from bevbench.config import Config
+
 TAG_SWEEP = "bevbench.sweep"
 TAG_KEY = "bevbench.sweep_key"
 TAG_CHILD = "bevbench.sweep.child"
@@ -146,3 +148,13 @@ def finish_parent(client, exp_id: str, parent_id: str, child_keys: list[str], sp
     if done == total:
         client.set_terminated(parent_id, "FINISHED")
     return done, runs
+
+
+def resolve_tracking_uri(explicit: str | None, cfg: Config) -> str:
+    """--tracking-uri > ``train.tracking_uri`` > $MLFLOW_TRACKING_URI > ``sqlite:///<cwd>/mlflow.db``.
+
+    The rule is :func:`bevbench.training.tracking.resolve_tracking_uri`'s (one rule for train, sweep, ui).
+    """
+    from bevbench.training.tracking import resolve_tracking_uri as rule
+
+    return rule(explicit or cfg.train.tracking_uri or None)

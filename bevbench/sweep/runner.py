@@ -1,39 +1,8 @@
-"""The sweep runner: the study's grid as one parent MLflow run with one nested child run per (entry, seed).
-
-``bevbench sweep`` calls :func:`run_sweep`. The grid is config (``cfg.sweep``, see
-:class:`bevbench.config.SweepConfig`): each entry names a model, camera layout and loss and may carry any
-dotted config override. Every child is trained with :func:`bevbench.training.run.train` and then evaluated with
-:func:`bevbench.training.run.evaluate` on each split of ``cfg.sweep.evaluate`` (study: ``Town01`` = validation
-route 00, ``Town02`` = all Town02 routes), which logs ``{split}/iou_road|iou_lane|iou_route`` (and
-``iou_vehicle`` / ``iou_pedestrian`` for an entry whose ``bev.channels`` has them) and the per-frame IoU table to
-the child run.
-
-Resuming (the sweep can be SIGKILLed at any moment and the same command rerun):
-
-* The parent run is found again by its **sweep key**, a hash of preset, user overrides, grid, seeds, test
-  splits and the dataset's manifest, stored as the tag ``bevbench.sweep_key``. Hardware flags, the tracking
-  URI and ``--only`` are not part of the key, so machines with different GPUs or subsets share one parent.
-* A child is found by the tags ``mlflow.parentRunId`` and ``bevbench.sweep.child`` (``name/seed=S``). Its
-  stage tag ``bevbench.sweep.stage`` moves ``training`` -> ``trained`` -> ``done``; a ``done`` child is skipped,
-  a ``trained`` one is only evaluated on the splits whose metrics are missing, any other one is marked KILLED if
-  it was left RUNNING and resumed from ``last.ckpt`` in its own MLflow run (``train(resume=True)``). A child
-  killed before its first checkpoint has nothing to resume: its run is marked KILLED and deleted (MLflow
-  trash) and it is trained afresh, so no duplicate and no orphan is left.
-* Checkpoints live in ``<train.runs_dir>/<sweep.dir>/<key>/seed-<S>/<run name>/``; ``sweep.json`` there is a
-  human-readable summary (MLflow is the source of truth).
-
-Distributed training (``--strategy ddp --devices N``, ``--num-nodes``): Lightning starts the other ranks by
-re-running the same command. Only global rank 0 reads or writes sweep state; it writes ``plan.json`` (the
-ordered list of trainings) before training and the other ranks follow that plan, calling ``train`` with the
-same arguments and never ``evaluate`` (:mod:`bevbench.sweep_plan`). Multi-node runs therefore need
-``train.runs_dir`` on a shared file system.
-
-Several workers on one tracking server (or sqlite file), each with its own ``--only`` subset, share one parent
-run: :mod:`bevbench.sweep_tracking` elects exactly one parent per sweep key and sets its final status.
-"""
+"""The sweep runner: :func:`run_sweep` trains and evaluates each pending child of the grid under the sweep's
+parent MLflow run (rank 0), or follows rank 0's plan (DDP ranks > 0); the package docstring
+(:mod:`bevbench.sweep`) has how a sweep resumes."""
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -43,180 +12,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from bevbench.config import CAMERA_LAYOUTS, Config, apply_overrides
+from bevbench.config import Config
 from bevbench.errors import BevbenchError
-from bevbench.sweep_plan import PLAN_ENV, PLAN_FILE, follow_plan, write_plan
-from bevbench.sweep_tracking import (  # noqa: F401  (TAG_* re-exported: part of this module's API)
-    TAG_CHILD, TAG_KEY, TAG_PARENT, TAG_PROGRESS, TAG_STAGE, TAG_SWEEP, children_of, experiment_id,
-    find_or_create_parent, finish_parent, missing_splits, parent_params, search, stage,
-)
+from bevbench.sweep.grid import Child, child_config, eval_splits, plan_children
+from bevbench.sweep.key import dataset_id, sweep_key
+from bevbench.sweep.plan import PLAN_ENV, PLAN_FILE, follow_plan, write_plan
+from bevbench.sweep.tracking import (TAG_CHILD, TAG_KEY, TAG_STAGE, children_of, experiment_id, find_or_create_parent,
+                                     finish_parent, missing_splits, parent_params, resolve_tracking_uri, stage)
 
-#: Grid-entry shorthands -> dotted config keys.
-SHORTHANDS = {"model": "model.name", "cameras": "loader.cameras", "loss": "train.loss"}
-#: Dotted keys that do not change what a sweep computes (hardware, bookkeeping): left out of the sweep key.
-NON_IDENTITY_KEYS = frozenset(
-    {
-        "train.accelerator", "train.devices", "train.num_nodes", "train.strategy", "train.precision",
-        "train.tracking_uri", "train.runs_dir", "train.experiment", "loader.workers", "sweep.dir", "sweep.grid", "sweep.seeds",
-        "sweep.evaluate",
-    }
-)
 TrainFn = Callable[..., dict]
 EvaluateFn = Callable[..., dict]
 
 
-# ----------------------------------------------------------------------------------------------- the grid
-@dataclass(frozen=True)
-class GridEntry:
-    """One grid entry resolved: run name and its dotted overrides (shorthands expanded)."""
-
-    name: str
-    overrides: dict[str, Any]
-
-
-@dataclass(frozen=True)
-class Child:
-    """One child run of the sweep: a grid entry at one seed."""
-
-    entry: GridEntry
-    seed: int
-
-    @property
-    def name(self) -> str:
-        return self.entry.name
-
-    @property
-    def key(self) -> str:
-        """``name/seed=S``: the child's identity inside its sweep (tag ``bevbench.sweep.child``)."""
-        return f"{self.entry.name}/seed={self.seed}"
-
-
-def entry_name(overrides: dict[str, Any]) -> str:
-    """Default run name of an entry: ``{model}-{loss}-{n}cam`` (DESIGN.md), e.g. ``cvt-l1-4cam``."""
-    names = overrides.get("loader.camera_names")
-    n = len(names) if names else overrides.get("loader.cameras", 4)
-    return f"{overrides.get('model.name', 'cvt')}-{overrides.get('train.loss', 'focal')}-{n}cam"
-
-
-def expand_grid(cfg: Config) -> list[GridEntry]:
-    """``cfg.sweep.grid`` -> validated :class:`GridEntry` list (unique names, known keys, known layouts)."""
-    grid = cfg.sweep.grid
-    if not isinstance(grid, list) or not grid:
-        raise BevbenchError("the grid must be a non-empty list of entries", field="sweep.grid")
-    entries: list[GridEntry] = []
-    for i, raw in enumerate(grid):
-        where = f"sweep.grid[{i}]"
-        if not isinstance(raw, dict):
-            raise BevbenchError(f"entry must be a dict, got {type(raw).__name__}", field=where)
-        overrides: dict[str, Any] = {}
-        name = None
-        for key, value in raw.items():
-            if key == "name":
-                name = str(value)
-            elif key in SHORTHANDS:
-                overrides[SHORTHANDS[key]] = value
-            elif "." in key:
-                overrides[key] = value
-            else:
-                valid = ", ".join(["name", *SHORTHANDS, "<section>.<key>"])
-                raise BevbenchError(f"unknown entry key {key!r}; valid: {valid}", field=f"{where}.{key}")
-        try:
-            child_cfg = apply_overrides(cfg, overrides)
-        except BevbenchError as exc:
-            raise BevbenchError(f"bad override ({exc})", field=where) from exc
-        if not child_cfg.loader.camera_names and child_cfg.loader.cameras not in CAMERA_LAYOUTS:
-            raise BevbenchError(
-                f"cameras={child_cfg.loader.cameras!r}; valid: {sorted(CAMERA_LAYOUTS)} (or set loader.camera_names)",
-                field=f"{where}.cameras",
-            )
-        name = name or entry_name(overrides)
-        if not name or "/" in name:
-            raise BevbenchError(f"bad run name {name!r} (non-empty, no '/')", field=f"{where}.name")
-        if any(e.name == name for e in entries):
-            raise BevbenchError(f"duplicate run name {name!r}; give the entry a distinct 'name'", field=f"{where}.name")
-        entries.append(GridEntry(name, overrides))
-    return entries
-
-
-def plan_children(cfg: Config, only: list[str] | None = None) -> list[Child]:
-    """Children in run order (seed-major: the whole grid at seed 0, then seed 1, ...), restricted to ``only``."""
-    entries = expand_grid(cfg)
-    names = [e.name for e in entries]
-    for name in only or []:
-        if name not in names:
-            raise BevbenchError(f"unknown run name {name!r}; valid: {', '.join(names)}", field="--only")
-    seeds = cfg.sweep.seeds
-    if not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds):
-        raise BevbenchError(f"seeds must be a non-empty list of distinct integers, got {seeds!r}", field="sweep.seeds")
-    selected = [e for e in entries if not only or e.name in only]
-    return [Child(e, int(s)) for s in seeds for e in selected]
-
-
-def eval_splits(cfg: Config) -> list[tuple[str, str]]:
-    """``cfg.sweep.evaluate`` -> ``[(split name, route spec or town), ...]`` (``@val``/``@test`` resolved)."""
-    out: list[tuple[str, str]] = []
-    for i, item in enumerate(cfg.sweep.evaluate):
-        name, sep, spec = str(item).partition("=")
-        name, spec = name.strip(), spec.strip()
-        if not sep or not name or not spec or "/" in name:
-            raise BevbenchError(f"expected NAME=SPEC (e.g. Town02=Town02), got {item!r}", field=f"sweep.evaluate[{i}]")
-        if spec.startswith("@"):
-            attr = spec[1:]
-            if attr not in ("train", "val", "test"):
-                raise BevbenchError(f"{spec!r}: valid references are @train, @val, @test", field=f"sweep.evaluate[{i}]")
-            spec = getattr(cfg.loader, attr)
-        if any(n == name for n, _ in out):
-            raise BevbenchError(f"duplicate split name {name!r}", field=f"sweep.evaluate[{i}]")
-        out.append((name, spec))
-    return out
-
-
-def child_config(cfg: Config, child: Child, sweep_dir: Path, tracking_uri: str) -> Config:
-    """The full config of one child: sweep config + entry overrides + seed + its checkpoint folder."""
-    ccfg = apply_overrides(cfg, child.entry.overrides)
-    ccfg.train.seed = child.seed
-    ccfg.train.runs_dir = str(sweep_dir / f"seed-{child.seed}")
-    ccfg.train.tracking_uri = tracking_uri
-    return ccfg
-
-
-# ----------------------------------------------------------------------------------------------- identity
-def dataset_id(data_dir: str | Path) -> str:
-    """SHA-256 of the dataset's manifest (canonical JSON): the same data gives the same id on any machine."""
-    from bevbench.data.format import read_manifest
-
-    meta = read_manifest(data_dir)
-    return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()
-
-
-def sweep_key(cfg: Config, overrides: dict[str, Any] | None, data_id: str) -> str:
-    """Hash (16 hex) of what a sweep computes: preset, user overrides, the resolved config (so a changed preset
-    definition, e.g. after an upgrade, starts a new sweep instead of reusing runs made with other settings),
-    grid, seeds, test splits, dataset. Hardware and tracking keys (``NON_IDENTITY_KEYS``) are left out."""
-    ident = {
-        "preset": cfg.preset,
-        "config": {k: v for k, v in cfg.flat().items() if k not in NON_IDENTITY_KEYS},
-        "overrides": {k: str(v) for k, v in sorted((overrides or {}).items()) if k not in NON_IDENTITY_KEYS},
-        "grid": cfg.sweep.grid,
-        "seeds": [int(s) for s in cfg.sweep.seeds],
-        "evaluate": list(cfg.sweep.evaluate),
-        "data": data_id,
-    }
-    return hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-# ----------------------------------------------------------------------------------------------- tracking
-def resolve_tracking_uri(explicit: str | None, cfg: Config) -> str:
-    """--tracking-uri > ``train.tracking_uri`` > $MLFLOW_TRACKING_URI > ``sqlite:///<cwd>/mlflow.db``.
-
-    The rule is :func:`bevbench.training.tracking.resolve_tracking_uri`'s (one rule for train, sweep, ui).
-    """
-    from bevbench.training.tracking import resolve_tracking_uri as rule
-
-    return rule(explicit or cfg.train.tracking_uri or None)
-
-
-# ----------------------------------------------------------------------------------------------- the runner
 @dataclass
 class _Action:
     child: Child
