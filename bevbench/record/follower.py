@@ -7,15 +7,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 
 from bevbench.config import Config
 from bevbench.geometry import world_to_ego_xy
-
-if TYPE_CHECKING:
-    from bevbench.record.world import TownLayer
+from bevbench.record.world import TownLayer
 
 
 def project_on_route(route, xy: tuple[float, float], s_hint: float, window_m: float = 15.0) -> tuple[float, float]:

@@ -5,16 +5,14 @@ from __future__ import annotations
 
 from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from bevbench.config import Config
 from bevbench.data import format as fmt
 from bevbench.errors import BevbenchError
 from bevbench.record.actors import dynamic_channels
+from bevbench.record.job import RecordJob, RouteResult
 from bevbench.record.schedule import split_of
-
-if TYPE_CHECKING:
-    from bevbench.record.recorder import RecordJob, RouteResult
 
 
 def _existing_manifest(out: Path, cfg: Config) -> dict[str, Any]:

@@ -34,8 +34,9 @@ asynchronous mode and the actors are destroyed.
 This module is the capture loop (:func:`record`, :func:`record_route`, drive mode's ``_drive``); its parts live
 beside it: :mod:`bevbench.record.world` (the :class:`TownLayer` seam, :func:`prepare_world`, :func:`rig_specs`),
 :mod:`bevbench.record.schedule` (:func:`frame_positions`, :func:`route_spacings`), :mod:`bevbench.record.follower`
-(:class:`RouteFollower`, :func:`project_on_route`), :mod:`bevbench.record.progress` (the progress files) and
-:mod:`bevbench.record.manifest` (``dataset.json``). Their public names stay importable from here.
+(:class:`RouteFollower`, :func:`project_on_route`), :mod:`bevbench.record.progress` (the progress files),
+:mod:`bevbench.record.manifest` (``dataset.json``) and :mod:`bevbench.record.job` (:class:`RecordJob`,
+:class:`RouteResult`: what to record and what each route's recording did). Their public names stay importable from here.
 """
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ import hashlib
 import inspect
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
@@ -56,12 +57,13 @@ from bevbench.errors import BevbenchError
 from bevbench.geometry import BevGrid
 from bevbench.record.actors import dynamic_channels, with_actor_channels
 from bevbench.record.follower import ControllerState, RouteFollower, project_on_route, to_control
+from bevbench.record.job import RecordJob, RouteResult
 from bevbench.record.manifest import _existing_manifest, _write_manifest
 from bevbench.record.noise import DriveNoise, noise_fingerprint
 from bevbench.record.progress import PROGRESS_VERSION, _check_fingerprint, _progress_path, _read_progress
 from bevbench.record.schedule import _split_routes, frame_positions, route_spacings, split_of
 from bevbench.record.server import POSE_KEYS, Server, weather_kwargs
-from bevbench.record.traffic import TM_PORT, plan_traffic, traffic_settings
+from bevbench.record.traffic import plan_traffic, traffic_settings
 from bevbench.record.world import CARLA_MAPS, TownLayer, prepare_world, rig_specs
 
 #: Re-exported: these names were defined here before the recorder was split into its modules, and callers
@@ -95,32 +97,6 @@ def _bev(gt, route, s_m: float, pose: dict[str, float] | None) -> tuple[np.ndarr
     else:
         raise BevbenchError("drive mode needs BEV ground truth at the ego's own pose, which this town layer lacks; use --mode teleport", field="record.mode")
     return targets, gt.trajectory(route, s_m, pose=p)
-
-
-@dataclass
-class RouteResult:
-    """What one route's recording did."""
-
-    town: str
-    route_id: int
-    frames: int  # frames in the route (complete) or written so far
-    new_frames: int  # frames written by this call
-    skipped: bool  # already complete
-    bytes: int = 0
-
-
-@dataclass
-class RecordJob:
-    """What to record: one town's routes into ``out``."""
-
-    town: str
-    out: Path
-    routes_file: Path | None = None  # None: the town's embedded procedural routes
-    route_ids: list[int] | None = None
-    spacing_m: float | None = None  # None: the generator's spacing for the route's split (route_spacings)
-    procedural: bool = False  # build the server's world from our embedded procedural town
-    xodr_file: Path | None = None  # build the server's world from this OpenDRIVE file
-    tm_port: int = TM_PORT  # the Traffic Manager's port (moving traffic, generate.vehicles_per_km > 0)
 
 
 # ============================================================================================ per route

@@ -9,15 +9,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 from bevbench.config import Config
 from bevbench.data import format as fmt
 from bevbench.errors import BevbenchError
+from bevbench.record.job import RecordJob
 from bevbench.record.server import CameraSpec, Server
-
-if TYPE_CHECKING:
-    from bevbench.record.recorder import RecordJob
 
 #: Maps the server knows by name (``client.load_world``): CARLA 0.9.16's towns (with the additional maps), the
 #: layered ``_Opt`` variants included. There is no ``Town10``: it is ``Town10HD`` / ``Town10HD_Opt``.
