@@ -82,3 +82,18 @@ def test_bad_names_and_taps():
         build_backbone("efficientnet_b99")
     with pytest.raises(BevbenchError, match="out of range"):
         build_backbone("efficientnet_b4", out_indices=(2, 9))
+
+
+def test_pretrained_path_and_old_keyword_agree(tmp_path, full_b4):
+    """``pretrained=PATH`` and the older ``pretrained_file=PATH`` load the same; errors name their own field."""
+    from bevbench.models.backbone import build_backbone  # the models-level wrapper takes pretrained_file only
+
+    path = tmp_path / "b4.pth"
+    torch.save(full_b4.state_dict(), path)
+    new = build_backbone("efficientnet_b4", pretrained=str(path), out_indices=(2, 4))
+    old = build_backbone("efficientnet_b4", pretrained_file=str(path), out_indices=(2, 4))
+    assert new.weights == old.weights and new.weights.source == f"file:{path.resolve()}"
+    assert torch.equal(new.model.conv_stem.weight, old.model.conv_stem.weight)
+    assert build_backbone("efficientnet_b4").weights.source == "none"
+    with pytest.raises(BevbenchError, match="model.pretrained:"):
+        build_backbone("efficientnet_b4", pretrained=str(tmp_path / "nope.pth"))
