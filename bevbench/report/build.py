@@ -5,7 +5,8 @@ from the dataset, loads each child's checkpoint to run the inference grid and to
 (:mod:`~bevbench.report.inference`), writes everything into ``reports/<sweep id>/<town>/`` (or ``out``) and logs
 that folder onto the sweep's parent run under ``report/<town>/``. The pieces live beside it: tables and their
 renderers (:mod:`~bevbench.report.tables`), figures, the route map (:mod:`~bevbench.report.maps`), the summary
-(:mod:`~bevbench.report.summary`) and ``report.md`` / ``report.json`` (:mod:`~bevbench.report.document`).
+(:mod:`~bevbench.report.summary`), ``report.md`` / ``report.json`` (:mod:`~bevbench.report.document`) and
+what a build produced (:class:`~bevbench.report.result.ReportResult`, importable from here too).
 
 Outputs (file names are stable; tests and docs rely on them)::
 
@@ -29,7 +30,6 @@ from __future__ import annotations
 
 import json
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -48,28 +48,12 @@ from bevbench.report.data import Sweep, load_sweep, metric_history, per_frame, t
 from bevbench.report.document import json_default, report_json, report_md  # noqa: E402
 from bevbench.report.inference import load_models, measure_speed, run_inference  # noqa: E402
 from bevbench.report.maps import route_path, town_map  # noqa: E402
-from bevbench.report.findings import Finding, scorecard  # noqa: E402
+from bevbench.report.findings import scorecard  # noqa: E402
+from bevbench.report.result import ReportResult  # noqa: E402
 from bevbench.report.summary import default_route_models, summary_text  # noqa: E402
 
 #: Keys of a sweep parent run (params or tags) that may name its dataset folder.
 DATA_KEYS = ("data", "data_dir", "dataset", "bevbench.data", "loader.data_dir")
-
-
-@dataclass
-class ReportResult:
-    """What :func:`build_report` produced: the output folder, the files, the tables and the summary text."""
-
-    out_dir: Path
-    sweep: Sweep
-    town: str
-    files: list[Path] = field(default_factory=list)
-    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
-    summary: str = ""
-    notes: list[str] = field(default_factory=list)
-    route: int | None = None
-    frame: int | None = None
-    findings: list[Finding] = field(default_factory=list)
-    fixed_threshold: float = 0.5
 
 
 # ----------------------------------------------------------------------------------------------- helpers

@@ -1,11 +1,11 @@
 """The report's two tying documents: ``report.md`` (tables and figures inline, and the Findings scorecard of
 :mod:`bevbench.report.findings` rendered by :func:`findings_markdown`) and ``report.json`` (the key numbers,
-machine-readable), from a :class:`bevbench.report.build.ReportResult`."""
+machine-readable), from a :class:`bevbench.report.result.ReportResult`."""
 from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -13,9 +13,8 @@ import pandas as pd
 from bevbench.report import findings as FD
 from bevbench.report import reference
 from bevbench.report import tables as T
-
-if TYPE_CHECKING:
-    from bevbench.report.build import ReportResult
+from bevbench.report.result import ReportResult
+from bevbench.report.robustness import report_section
 
 #: report.md lists every comparison of a finding up to this many, else only the telling ones.
 MAX_LISTED = 8
@@ -157,8 +156,6 @@ def report_md(result: ReportResult, ci_note: str) -> str:
         ]
         if "speed_accuracy.png" in names:
             parts += ["![speed against accuracy](speed_accuracy.png)", ""]
-    from bevbench.robustness.outputs import report_section
-
     parts += report_section(result.out_dir)  # written by `bevbench robustness` into the same folder, if it ran
     if result.notes:
         parts += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]

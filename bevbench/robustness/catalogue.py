@@ -23,8 +23,7 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 from bevbench.errors import BevbenchError, unknown_name
-
-GROUPS = ("sensor", "calibration", "image", "scene")
+from bevbench.report.robustness import GROUPS  # noqa: F401  (the groups' order, shared with the report's tables)
 BLIND_NAME = "blind"  # the blind reference (:data:`BLIND`)
 #: The evaluations without severities and outside the mRR: the clean images and the blind reference.
 UNGRADED = ("clean", BLIND_NAME)

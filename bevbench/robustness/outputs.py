@@ -1,4 +1,5 @@
-"""Tables, figure, JSON and MLflow logging of a robustness run, and its section of ``report.md``.
+"""Tables, figure, JSON and MLflow logging of a robustness run; its section of ``report.md`` is rendered by
+:mod:`bevbench.report.robustness` (which the report reads too), from the ``robustness.json`` written here.
 
 Files (in the report folder of the town, ``reports/<sweep id>/<town>/``)::
 
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from pathlib import Path
 from typing import Any
 
@@ -33,26 +33,11 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from bevbench.data import format as fmt  # noqa: E402
+from bevbench.report.robustness import (  # noqa: E402, F401  (FILES, START, END, summary_markdown, report_section: re-exported)
+    ALL_CHANNELS, CHANNELS, END, EXTRA_HEADINGS, FILES, HEADINGS, START, _f, _groups, _heading, _summary_rows, channels_in,
+    markdown_table, report_section, summary_markdown, update_report_md,
+)
 from bevbench.robustness import catalogue as cat  # noqa: E402
-
-#: Channel headings as in the report's IoU tables (route = the paper's "Trajectory").
-HEADINGS = {"road": "Road", "route": "Trajectory", "lane": "Lane"}
-#: Headings of the optional channels (``bev.channels`` after the study's three), in their order.
-EXTRA_HEADINGS = {"vehicle": "Vehicle", "pedestrian": "Pedestrian"}
-CHANNELS = tuple(fmt.CHANNELS)  # the study's three: mean_iou, rr and the overall mrr are over these
-ALL_CHANNELS = (*CHANNELS, *EXTRA_HEADINGS)
-
-
-def channels_in(columns) -> list[str]:
-    """The channels with an ``iou_<channel>`` column (or ``mrr_<channel>`` key), the study's three first."""
-    cols = set(columns)
-    return [c for c in ALL_CHANNELS if c in CHANNELS or f"iou_{c}" in cols or f"mrr_{c}" in cols]
-
-
-def _heading(c: str) -> str:
-    return HEADINGS.get(c) or EXTRA_HEADINGS[c]
-FILES = ("robustness.md", "robustness.tex", "robustness.csv", "robustness.png", "robustness.json")
-START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
 
 
 # ----------------------------------------------------------------------------------------------- numbers
@@ -120,23 +105,6 @@ def summary(agg: pd.DataFrame, models: list[str]) -> dict[str, dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------------------------- tables
-def _f(v: float, digits: int = 3) -> str:
-    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
-
-
-def _summary_rows(summ: dict[str, dict[str, Any]], groups: list[str]) -> tuple[list[str], list[list[str]]]:
-    extra = [c for c in EXTRA_HEADINGS if any(f"mrr_{c}" in s for s in summ.values())]
-    shown = [*HEADINGS, *extra]
-    blind = any("blind_mean_iou" in s for s in summ.values())
-    head = ["Model", "Clean mIoU", *(["Blind mIoU (ratio)"] if blind else []), *[f"mRR {_heading(c)}" for c in shown], "mRR",
-            *[f"mRR {g}" for g in groups], "Worst corruption"]
-    rows = []
-    for m, s in summ.items():
-        worst = f"{s['worst']} ({_f(s['worst_rr'], 2)})" if s["worst"] else "–"
-        cells = [f"{_f(s.get('blind_mean_iou', math.nan))} ({_f(s.get('blind_rr', math.nan), 2)})"] if blind else []
-        rows.append([m, _f(s["clean_mean_iou"]), *cells, *[_f(s.get(f"mrr_{c}", math.nan)) for c in shown], _f(s["mrr"]),
-                     *[_f(s[f"mrr_{g}"]) for g in groups], worst])
-    return head, rows
 
 
 def _detail_rows(agg: pd.DataFrame, models: list[str]) -> tuple[list[str], list[list[str]], list[list[bool]]]:
@@ -163,14 +131,6 @@ def _detail_rows(agg: pd.DataFrame, models: list[str]) -> tuple[list[str], list[
     return head, rows, bold
 
 
-def markdown_table(head: list[str], rows: list[list[str]], bold: list[list[bool]] | None = None) -> str:
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|"]
-    for i, r in enumerate(rows):
-        cells = [f"**{c}**" if bold and bold[i][j] and c else c for j, c in enumerate(r)]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
 def _tex(text: str) -> str:
     for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#")):
         text = text.replace(a, b)
@@ -185,14 +145,6 @@ def latex_table(head: list[str], rows: list[list[str]], caption: str, label: str
         lines.append(" & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
     return "\n".join(lines) + "\n"
-
-
-def _groups(summ: dict[str, dict[str, Any]]) -> list[str]:
-    return [g for g in cat.GROUPS if any(np.isfinite(s[f"mrr_{g}"]) for s in summ.values())]
-
-
-def summary_markdown(summ: dict[str, dict[str, Any]]) -> str:
-    return markdown_table(*_summary_rows(summ, _groups(summ)))
 
 
 # ----------------------------------------------------------------------------------------------- figure
@@ -321,41 +273,6 @@ def write_outputs(result) -> list[Path]:
     result.files.extend(paths)
     update_report_md(out)
     return paths
-
-
-def report_section(out_dir: str | Path) -> list[str]:
-    """Lines of the Robustness section of ``report.md`` (between markers), or [] without ``robustness.json``."""
-    path = Path(out_dir) / "robustness.json"
-    if not path.is_file():
-        return []
-    meta = json.loads(path.read_text())
-    summ = {m: {k: (math.nan if v is None else v) for k, v in meta["summary"][m].items()} for m in meta["models"]}
-    rt = meta.get("runtime", {})
-    return [START, "## Robustness", "",
-            f"Every model under {len(meta['corruptions'])} test-time corruptions at severities "
-            f"{', '.join(map(str, meta['severities']))} on {meta['frames']} frames "
-            f"({rt.get('wall_s', float('nan')):.0f} s). Mean resilience rate (mRR: corrupted / clean IoU, mean over "
-            "corruptions of the mean over severities) per channel and group; details in [robustness.md](robustness.md) "
-            "([LaTeX](robustness.tex), [CSV](robustness.csv)).", "",
-            summary_markdown(summ), "![IoU against severity](robustness.png)", "", END, ""]
-
-
-def update_report_md(out_dir: str | Path) -> bool:
-    """Put the current Robustness section into an existing ``report.md`` (replacing an older one, else
-    before its Notes, else at the end). False when there is no ``report.md``."""
-    path = Path(out_dir) / "report.md"
-    if not path.is_file():
-        return False
-    text = path.read_text()
-    section = "\n".join(report_section(out_dir))
-    if START in text and END in text:
-        text = re.sub(re.escape(START) + r".*?" + re.escape(END) + r"\n?", lambda _: section, text, flags=re.S)
-    elif "\n## Notes\n" in text:
-        text = text.replace("\n## Notes\n", "\n" + section + "\n## Notes\n", 1)
-    else:
-        text = text.rstrip("\n") + "\n\n" + section
-    fmt.atomic_write_text(path, text)
-    return True
 
 
 def log_to_mlflow(result) -> None:
