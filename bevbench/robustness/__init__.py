@@ -7,9 +7,12 @@
 * :mod:`~bevbench.robustness.cache`: per-image backbone feature reuse for the CVT.
 * :mod:`~bevbench.robustness.channels`: each model's own ``bev.channels`` (their union loaded once, checked
   against the dataset's ``bev_channels``).
-* :mod:`~bevbench.robustness.runner`: loads the sweep's models once and evaluates them pass by pass.
+* :mod:`~bevbench.robustness.evaluate`: evaluates loaded models pass by pass (probing, planning, the IoUs).
 * :mod:`~bevbench.robustness.parallel`: ``--devices N``, the models split over N CPU processes (Fabric ddp_spawn).
-* :mod:`~bevbench.robustness.outputs`: tables, figure, JSON, MLflow metrics, the section of ``report.md``.
+* :mod:`~bevbench.robustness.runner`: ``bevbench robustness``: loads the sweep's models once, evaluates them here or
+  in parallel, writes the outputs.
+* :mod:`~bevbench.robustness.outputs`: tables, figure, JSON, MLflow metrics; the section of ``report.md`` is
+  :mod:`bevbench.report.robustness` (the report reads it too).
 
 See docs/robustness.md.
 """

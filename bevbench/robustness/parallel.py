@@ -1,7 +1,7 @@
 """``--devices N``: the models of a robustness pass split over N CPU processes (Lightning Fabric, ``ddp_spawn``).
 
 Each rank evaluates its share of the sweep's children (round robin in the paper's model order, so the CVTs
-and UNets spread over the ranks) with :func:`bevbench.robustness.runner.evaluate_models` -- its own loader,
+and UNets spread over the ranks) with :func:`bevbench.robustness.evaluate.evaluate_models` -- its own loader,
 the same frames, corruptions and seed -- and the results are gathered on rank 0
 (``torch.distributed.all_gather_object`` over gloo), put back in model order and returned to the caller. The
 numbers are those of one process: every model sees the same batches either way. The ranks end with a barrier
@@ -20,6 +20,7 @@ import pandas as pd
 import torch
 
 from bevbench.errors import BevbenchError
+from bevbench.robustness.evaluate import evaluate_models
 
 
 def shares(n_models: int, devices: int) -> list[list[int]]:
@@ -30,8 +31,6 @@ def shares(n_models: int, devices: int) -> list[list[int]]:
 def _rank_main(fabric, models, data, town, sel, kwargs: dict[str, Any], threads: int):
     """One rank: evaluate its share, gather everything on rank 0, tear the group down."""
     import torch.distributed as dist
-
-    from bevbench.robustness.runner import evaluate_models
 
     if threads:
         torch.set_num_threads(int(threads))

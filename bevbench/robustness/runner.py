@@ -1,39 +1,14 @@
-"""Evaluate every child of a sweep under the corruption catalogue on one town.
+"""``bevbench robustness``: load every child of a sweep once (:func:`load_models`), evaluate them all under the
+corruption catalogue on one town -- in this process (:func:`bevbench.robustness.evaluate.evaluate_models`, where the
+passes are described) or split over ``--devices`` processes (:mod:`bevbench.robustness.parallel`) -- and write and
+log the outputs (:mod:`bevbench.robustness.outputs`).
 
-One loader walks the frames once per *pass*; each batch is fed to every model (each loaded once):
-
-* **pass 0, clean images**: the clean evaluation plus every sensor and calibration instance, which only change
-  one model's batch (:func:`bevbench.robustness.ops.apply_instance`). For the CVT a
-  :class:`~bevbench.robustness.cache.FeatureCache` reuses the backbone features of unchanged and black images,
-  so these instances cost little more than the network after the backbone.
-* **one pass per image corruption and severity**: the albumentations corruption is applied in the loader
-  workers (:class:`~bevbench.robustness.loader.PassDataset`), the same corrupted frames for every model.
-* **one pass per rendered scene shift**: the same frames from the re-rendered dataset.
-
-Before the passes each model is probed on one batch: a model whose output does not change when K and E are
-perturbed (the UNet, which takes no calibration) gets its clean prediction for the calibration instances; a
-model that cannot run with one camera fewer (the UNet stacks a fixed number of cameras) has ``camera-removed``
-reported as not applicable, never zero-filled. IoU is dataset-level per channel (``BevIoU``, torchmetrics) over
-the chosen frames, at each model's own threshold.
-
-Each model is scored on its own ``bev.channels`` (road, lane, route, then optional vehicle / pedestrian): the
-loader reads the union of the models' channels once (:func:`~bevbench.robustness.channels.union_channels`; the dataset must store them,
-:func:`~bevbench.robustness.channels.check_stored_channels`) and :func:`_model_batch` hands each model its own (``LoadedModel.bev_index``).
-
-Speed options (docs/robustness.md, Speed): ``fold`` folds each model's BatchNorms into the convolutions before
-anything runs (:func:`bevbench.models.fold.fold_batchnorm`, same logits to 1e-4), ``precision="bf16-mixed"``
-runs every forward under ``torch.autocast("cpu", torch.bfloat16)``, ``engine="openvino"`` runs the CVTs'
-backbones in OpenVINO Runtime (:mod:`bevbench.robustness.engine`), ``encoder_batch`` (default 8) caps the images
-per backbone call (either engine; same module), and ``devices`` > 1 splits the models over that many CPU
-processes (:mod:`bevbench.robustness.parallel`).
+The evaluation's names (``evaluate_models``, ``LoadedModel``, ``Pass``, ``plan``, ``probe``, ``check_precision``,
+...) stay importable from here.
 """
 from __future__ import annotations
 
-import contextlib
-import copy
-import functools
 import logging
-import resource
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -43,66 +18,15 @@ from typing import Any
 import pandas as pd
 import torch
 
-from bevbench.data import format as fmt
 from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
-from bevbench.robustness.cache import FeatureCache, attach
-from bevbench.robustness.channels import check_stored_channels, union_channels
-from bevbench.robustness.engine import ENCODER_BATCH, apply_engine, check_encoder_batch, check_engine, detach
-from bevbench.robustness.loader import PassDataset, collate_passes, frame_ids, frame_subset, worker_init
-from bevbench.robustness.ops import apply_instance, translation_error, yaw_error
+from bevbench.robustness.engine import ENCODER_BATCH, check_encoder_batch, check_engine
+from bevbench.robustness.evaluate import (  # noqa: F401  (re-exported: defined here before the split)
+    CHANNEL_NAMES, PRECISIONS, LoadedModel, Pass, _model_batch, autocast, check_precision, evaluate_models, plan, probe,
+)
+from bevbench.robustness.parallel import evaluate_parallel
 
 log = logging.getLogger(__name__)
-
-CHANNEL_NAMES = tuple(fmt.CHANNELS)  # the study's three, first in every model's channel list
-PRECISIONS = ("32-true", "bf16-mixed")  # --precision of the robustness pass
-
-
-def _never() -> bool:
-    return False
-
-
-def check_precision(precision: str) -> str:
-    """``precision`` if it is one of :data:`PRECISIONS` ("32" is "32-true"), else a :class:`BevbenchError`."""
-    p = "32-true" if str(precision) in ("32", "fp32") else str(precision)
-    if p not in PRECISIONS:
-        raise BevbenchError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}", field="--precision")
-    return p
-
-
-def autocast(precision: str):
-    """The context the model forwards run in: bf16 autocast on CPU for "bf16-mixed", nothing for fp32."""
-    if precision == "bf16-mixed":
-        return torch.autocast("cpu", dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
-@dataclass
-class LoadedModel:
-    """One child of the sweep, loaded once: its network, cameras (and their positions in the loaded set)."""
-
-    label: str
-    run_id: str
-    module: Any
-    cameras: list[str]
-    threshold: float
-    index: list[int] = field(default_factory=list)  # positions of ``cameras`` in the loader's camera list
-    channels: list[str] = field(default_factory=lambda: list(CHANNEL_NAMES))  # its ``bev.channels`` (road, lane, route, ...)
-    bev_index: list[int] = field(default_factory=list)  # positions of ``channels`` in the loader's BEV channel list
-    cache: FeatureCache | None = None
-    calibration_free: bool = False  # output unchanged under perturbed K and E (checked on a batch)
-    fixed_cameras: str = ""  # why the model cannot run with fewer cameras ("" = it can)
-
-
-@dataclass
-class Pass:
-    """One walk over the frames: ``kind`` clean | image | scene, its dataset index and corruption."""
-
-    kind: str
-    data: int = 0
-    corruption: str = "clean"
-    severity: int = 0
-    seconds: float = 0.0  # model time in the main process (wall)
 
 
 @dataclass
@@ -158,256 +82,6 @@ def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
         raise BevbenchError(f"the children load images at different sizes {sorted(sizes)}; evaluate them separately", field="--sweep")
     return out
 
-
-# ----------------------------------------------------------------------------------------------- probing
-def _model_batch(batch: dict[str, Any], m: LoadedModel) -> dict[str, Any]:
-    idx = torch.tensor(m.index)
-    out = {k: batch[k] for k in ("trajectory", "town", "route", "frame", "segment")}
-    same = not m.bev_index or m.bev_index == list(range(batch["bev"].shape[1]))  # no index set: the loader's channels
-    out["bev"] = batch["bev"] if same else batch["bev"].index_select(1, torch.tensor(m.bev_index, dtype=torch.long))  # [B,C_m,h,w]
-    for k in ("images", "intrinsics", "extrinsics"):
-        out[k] = batch[k].index_select(1, idx)
-    return out
-
-
-@torch.inference_mode()
-def probe(m: LoadedModel, batch: dict[str, Any]) -> None:
-    """Set ``m.calibration_free`` (same output under a 30 deg / 1 m / 1.5x-focal calibration change) and
-    ``m.fixed_cameras`` (the reason the model cannot run with one camera fewer, "" if it can)."""
-    mb = _model_batch(batch, m)
-    ref = m.module(mb)
-    bent = dict(mb, extrinsics=translation_error(yaw_error(mb["extrinsics"], m.cameras, 30.0), m.cameras, 1.0),
-                intrinsics=mb["intrinsics"] * torch.tensor([1.5, 1.5, 1.0]).view(3, 1))
-    m.calibration_free = bool(torch.equal(ref, m.module(bent)))
-    if len(m.cameras) > 1:
-        fewer = apply_instance(mb, m.cameras, cat.Instance("camera-removed", 1, (m.cameras[0],)))
-        try:
-            m.module(fewer)
-        except (BevbenchError, RuntimeError) as exc:
-            m.fixed_cameras = f"{m.module.cfg.model.name} takes exactly {len(m.cameras)} cameras in a fixed order ({exc})"
-
-
-def plan(models: list[LoadedModel], sel: cat.Selection) -> tuple[list[Pass], dict[str, list[list[cat.Instance]]], list[tuple[str, int, str]]]:
-    """Passes, and per model the instances of each pass; scene passes refer to ``scenes`` [(name, sev, dir)]."""
-    passes = [Pass("clean")]
-    for name in sel.corruptions:
-        if cat.CATALOGUE[name].group == "image":
-            passes += [Pass("image", 0, name, s) for s in sel.severities]
-    scenes = [(n, s, d) for (n, s), d in sorted(sel.scenes.items(), key=lambda kv: (list(cat.CATALOGUE).index(kv[0][0]), kv[0][1]))]
-    passes += [Pass("scene", i + 1, n, s) for i, (n, s, _) in enumerate(scenes)]
-    per_model: dict[str, list[list[cat.Instance]]] = {}
-    for m in models:
-        lists: list[list[cat.Instance]] = []
-        for p in passes:
-            if p.kind == "clean":
-                insts = [cat.CLEAN, cat.BLIND]
-                for name in sel.corruptions:
-                    if name in cat.BATCH_KINDS:
-                        for s in sel.severities:
-                            insts += cat.plan_instances(name, s, m.cameras, sel.camera, m.fixed_cameras)
-            else:
-                insts = [cat.Instance(p.corruption, p.severity)]
-            lists.append(insts)
-        per_model[m.label] = lists
-    return passes, per_model, scenes
-
-
-# ----------------------------------------------------------------------------------------------- main
-def _detached_after(fn):
-    """Decorator of :func:`evaluate_models`: whether it returns or raises (a bad ``--scene`` folder is found after
-    the engines are applied), every model's network is left as it came, without the feature cache or the engine
-    (:func:`~bevbench.robustness.engine.detach`: an OpenVINO encoder is closed), and ``LoadedModel.cache`` is None."""
-
-    @functools.wraps(fn)
-    def run(models: list[LoadedModel], *args, **kwargs):
-        try:
-            return fn(models, *args, **kwargs)
-        finally:
-            for m in models:
-                detach(m.module.net)
-                m.cache = None
-
-    return run
-
-
-@_detached_after
-def evaluate_models(
-    models: list[LoadedModel],
-    data: str | Path,
-    town: str,
-    sel: cat.Selection,
-    *,
-    frames: int = 0,
-    seed: int = 0,
-    batch_size: int = 8,
-    workers: int = 2,
-    progress: bool = False,
-    fold: bool = True,
-    precision: str = "32-true",
-    engine: str = "torch",
-    encoder_batch: int = ENCODER_BATCH,
-) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
-    """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
-    BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast, ``engine``
-    "openvino" runs the CVTs' image encoders in OpenVINO, and with ``encoder_batch`` > 0 (either engine) they run
-    on at most that many images per call (:mod:`bevbench.robustness.engine`, in place, undone at the end).
-
-    Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
-    """
-    from bevbench.models.fold import fold_batchnorm
-
-    from rich.progress import Progress
-
-    from bevbench.config import parse_route_list
-    from bevbench.data.datamodule import BevDataModule
-    from bevbench.data.dataset import finalize_batch
-    from bevbench.training.metrics import BevIoU
-    from bevbench.training.run import routes_for
-
-    if frames < 0:
-        raise BevbenchError(f"must be >= 0, got {frames}", field="--frames")
-    precision = check_precision(precision)
-    engine = check_engine(engine)
-    encoder_batch = check_encoder_batch(encoder_batch)
-    if batch_size <= 0 or workers < 0:
-        raise BevbenchError(f"batch size must be > 0 and workers >= 0, got {batch_size}, {workers}", field="--batch-size/--workers")
-    t_wall, t_cpu = time.perf_counter(), time.process_time()
-    kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    spec = routes_for(data, town)
-    first = fmt.route_dir(data, *parse_route_list(spec)[0])
-    rig = list(fmt.read_calibration(first))
-    if sel.camera is not None and sel.camera not in rig:
-        raise BevbenchError(f"unknown camera {sel.camera!r}; the rig has: {', '.join(rig)}", path=first / fmt.CALIBRATION, field="--camera")
-    notes: list[str] = []
-    cams = [c for c in rig if any(c in m.cameras for m in models)]
-    for m in models:
-        m.index = [cams.index(c) for c in m.cameras]
-    check_stored_channels(models, data, "--data")
-    channels = union_channels(models)  # loaded once; each model gets its own channels (bev_index)
-    for m in models:
-        m.bev_index = [channels.index(c) for c in m.channels]
-    cfg = copy.deepcopy(models[0].module.cfg)
-    cfg.loader.camera_names = cams
-    cfg.loader.skip_bad = False
-    cfg.bev.channels = channels
-    base = BevDataModule(cfg, data).split_dataset(spec, field="--town")
-    subset = frame_subset(len(base), int(frames))
-    all_ids = frame_ids(base)
-    ids = [all_ids[i] for i in subset]
-
-    # probe each model on one batch, then plan the passes and instances
-    sample = finalize_batch(collate_passes([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]]))
-    folded = {m.label: fold_batchnorm(m.module.eval()) if fold else 0 for m in models}
-    t_engine = time.perf_counter()
-    for m in models:
-        note = apply_engine(m.label, m.module.net, engine, precision, torch.get_num_threads(), encoder_batch)
-        if note:
-            notes.append(note)
-    engine_s = time.perf_counter() - t_engine
-    for m in models:
-        with autocast(precision):
-            probe(m, sample)
-        m.cache = attach(m.module.net)
-    passes, per_model, scenes = plan(models, sel)
-    bases = [torch.utils.data.Subset(base, subset.tolist())]
-    for name, sev, folder in scenes:
-        if not (Path(folder) / fmt.MANIFEST).is_file():
-            raise BevbenchError("not a bevbench dataset (no dataset.json)", path=folder, field=f"--scene {name}")
-        check_stored_channels(models, folder, f"--scene {name}")
-        ds = BevDataModule(cfg, folder).split_dataset(spec, field=f"--scene {name}")
-        sids = frame_ids(ds)
-        if len(sids) != len(all_ids) or [sids[i] for i in subset] != ids:
-            raise BevbenchError(f"its {town} frames differ from those of {data} (render it with the same preset, "
-                                "routes and frame counts)", path=folder, field=f"--scene {name}")
-        bases.append(torch.utils.data.Subset(ds, subset.tolist()))
-    setup_s = time.perf_counter() - t_wall
-
-    dataset = PassDataset(bases, passes, cams, seed)
-    n = len(subset)
-    batches = [[(p, int(i)) for i in range(a, min(a + batch_size, n))] for p in range(len(passes)) for a in range(0, n, batch_size)]
-    loader = torch.utils.data.DataLoader(
-        dataset, batch_sampler=batches, num_workers=int(workers), collate_fn=collate_passes,
-        worker_init_fn=worker_init if workers else None, prefetch_factor=2 if workers else None,
-    )
-    metrics: dict[tuple[str, cat.Instance], BevIoU] = {}
-    for m in models:
-        for insts in per_model[m.label]:
-            for inst in insts:
-                if inst.applicable:
-                    metrics[(m.label, inst)] = metric = BevIoU(m.threshold, m.channels)
-                    # under --devices N each process has its own models: torchmetrics must not all-reduce the states
-                    metric.distributed_available_fn = _never
-    n_forward = 0
-    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode(), autocast(precision):
-        task = bar.add_task(f"robustness {town}", total=len(batches))
-        for batch in loader:
-            p = batch.pop("pass")[0]
-            t0 = time.perf_counter()
-            batch = finalize_batch(batch)
-            for m in models:
-                mb = _model_batch(batch, m)
-                if m.cache is not None:
-                    m.cache.enabled = passes[p].kind == "clean"
-                clean_probs = None
-                for inst in per_model[m.label][p]:
-                    if not inst.applicable:
-                        continue
-                    if inst.group == "calibration" and m.calibration_free and clean_probs is not None:
-                        probs = clean_probs
-                    else:
-                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed)).float())  # [B,C_m,h,w]
-                        n_forward += 1
-                    if inst.corruption == "clean":
-                        clean_probs = probs
-                    metrics[(m.label, inst)].update(probs, mb["bev"])
-                if m.cache is not None:
-                    m.cache.clear()
-            passes[p].seconds += time.perf_counter() - t0
-            bar.update(task, advance=1, description=f"robustness {town}: {passes[p].corruption} {passes[p].severity or ''}")
-    del loader
-    kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-
-    rows = []
-    for m in models:
-        for insts in per_model[m.label]:
-            for inst in insts:
-                row = {"model": m.label, "run_id": m.run_id, "group": inst.group, "corruption": inst.corruption,
-                       "severity": inst.severity, "variant": inst.variant_name, "applicable": inst.applicable, "note": inst.reason}
-                if inst.applicable:
-                    values = metrics[(m.label, inst)].compute()
-                    row.update({f"iou_{c}": float(values[f"iou_{c}"]) for c in m.channels})
-                    if inst.group == "calibration" and m.calibration_free:
-                        row["note"] = "= clean: the model's output does not depend on K and E (checked on a batch)"
-                else:
-                    row.update({f"iou_{c}": float("nan") for c in m.channels})
-                rows.append(row)
-    for m in models:
-        if m.fixed_cameras and "camera-removed" in sel.corruptions:
-            notes.append(f"{m.label}: camera-removed not applicable: {m.fixed_cameras}")
-        if m.calibration_free and any(cat.CATALOGUE[c].group == "calibration" for c in sel.corruptions):
-            notes.append(f"{m.label}: calibration errors cannot change its output (it takes no K or E): its calibration rows equal clean")
-    cpu_children = (kids1.ru_utime + kids1.ru_stime) - (kids0.ru_utime + kids0.ru_stime)
-    runtime = {
-        "wall_s": time.perf_counter() - t_wall,
-        "setup_s": setup_s,
-        "cpu_s": time.process_time() - t_cpu + cpu_children,
-        "cpu_main_s": time.process_time() - t_cpu,
-        "cpu_workers_s": cpu_children,
-        "torch_threads": torch.get_num_threads(),
-        "workers": int(workers),
-        "batch_size": int(batch_size),
-        "forward_calls": n_forward,
-        "fold": bool(fold),
-        "folded_batchnorms": folded,
-        "precision": precision,
-        "engine": engine,
-        "encoder_batch": encoder_batch,
-        "engine_setup_s": round(engine_s, 3),
-        "devices": 1,
-        "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
-        "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
-    }
-    return pd.DataFrame(rows), runtime, notes, n  # @_detached_after: the networks as they came (folded)
 
 
 def run_robustness(
@@ -468,8 +142,6 @@ def run_robustness(
     kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision, engine=engine,
                   encoder_batch=encoder_batch)
     if devices > 1 and len(models) > 1:
-        from bevbench.robustness.parallel import evaluate_parallel
-
         rows, runtime, more, n = evaluate_parallel(models, data, town, sel, devices=devices, threads=threads,
                                                    workers=-(-int(workers) // int(devices)), **kwargs)
     else:
