@@ -21,6 +21,7 @@ from bevbench.config import BevConfig, resolve
 from bevbench.data import format as fmt
 from bevbench.data.synthetic import write_synthetic_dataset
 from bevbench.errors import BevbenchError
+from bevbench.training import evaluation as evaluation_mod
 from bevbench.training import module as module_mod
 from bevbench.training import run as run_mod
 from bevbench.training import tracking
@@ -205,8 +206,8 @@ def test_thresholds_selected_once_on_val_only(data_dir, workdir, tmp_path, monke
         shutil.copyfile(a["best_checkpoint"], other_run["best_checkpoint"])
     other = _retarget(data_dir, tmp_path / "other", "Town02")  # same Town01, different Town02 targets
     passes = []
-    real_pass = run_mod._test_pass
-    monkeypatch.setattr(run_mod, "_test_pass", lambda m, c, d, spec, split, *x, **k: passes.append((spec, split)) or real_pass(m, c, d, spec, split, *x, **k))
+    real_pass = evaluation_mod._test_pass
+    monkeypatch.setattr(evaluation_mod, "_test_pass", lambda m, c, d, spec, split, *x, **k: passes.append((spec, split)) or real_pass(m, c, d, spec, split, *x, **k))
     uri = a["tracking_uri"]
     ea = run_mod.evaluate(a["run_id"], data_dir, "Town02", tracking_uri=uri, split_name="Town02")
     assert passes == [("Town01:00", "val"), ("Town02:00,01", "Town02")]  # val first, though Town02 was asked for

@@ -7,12 +7,14 @@ state; the other ranks attach to what rank 0 made:
 * :func:`global_rank` tells them apart before ``torch.distributed`` is initialised (from the launcher's
   environment: ``RANK``, ``SLURM_PROCID``, ``NODE_RANK`` + ``LOCAL_RANK``);
 * :func:`wait_for_file` is the bounded wait of a non-zero rank for a file rank 0 writes (``run.json``,
-  ``plan.json``) that gives up when the launcher that started this rank is gone;
+  ``plan.json``) that gives up when the launcher that started this rank is gone; :func:`attach_run_file` is that
+  wait for the ``run.json`` of the run rank 0 creates (``train`` on a rank > 0 attaches to it, never creates one);
 * :func:`end_process_group` tears the process group down after a fit, so that rank 0 can evaluate on one
   device (no collective waits for the other ranks) and the next fit of a sweep starts a fresh group.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 from pathlib import Path
@@ -23,6 +25,11 @@ from bevbench.errors import BevbenchError
 #: Default bound of a non-zero rank's wait for rank 0 (seconds).
 WAIT_S = 600.0
 _PARENT_PID = os.getppid()
+#: How much older than this process a ``run.json`` may be for a DDP rank > 0 to attach to it (seconds).
+RUN_FILE_SLACK_S = 120.0
+#: How long a DDP rank > 0 waits for rank 0's ``run.json`` (in a sweep rank 0 first evaluates the previous child).
+RUN_FILE_WAIT_S = 3600.0
+_STARTED = time.time()
 
 
 def _env_int(*names: str) -> int:
@@ -89,3 +96,10 @@ def end_process_group() -> None:
 
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
+
+
+def attach_run_file(run_file: Path) -> dict:
+    """DDP rank > 0: wait (bounded) for the ``run.json`` rank 0 writes when it creates the run, and read it."""
+    fresh = lambda p: p.stat().st_mtime >= _STARTED - RUN_FILE_SLACK_S  # noqa: E731 (not a stale one)
+    wait_for_file(run_file, fresh, timeout_s=RUN_FILE_WAIT_S, what="run.json", field="run name")
+    return json.loads(run_file.read_text())

@@ -1,0 +1,80 @@
+"""What a training fit (:mod:`bevbench.training.run`) and an evaluation pass (:mod:`bevbench.training.evaluation`)
+share before Lightning starts: the run folder's file names, a run's default name and tags, the checks of the
+model / loss / camera names and of the precision, the device argument, and the seeding."""
+from __future__ import annotations
+
+from typing import Any
+
+from bevbench.config import CAMERA_LAYOUTS, Config
+from bevbench.errors import BevbenchError, unknown_name
+
+#: The run folder's ``run.json`` (run id, tracking URI, experiment, run name) and its checkpoints.
+RUN_FILE = "run.json"
+BEST, LAST = "best.ckpt", "last.ckpt"
+#: ``train.precision`` values passed to Lightning's Trainer (docs/sweep.md: which GPU takes which).
+PRECISIONS = ("32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true")
+
+
+def default_run_name(cfg: Config) -> str:
+    """``{model}-{loss}-{n}cam``, plus ``-s{seed}`` when the seed is not 0 (so seeds get their own folders)."""
+    from bevbench.training.module import n_cameras
+
+    name = f"{cfg.model.name}-{cfg.train.loss}-{n_cameras(cfg)}cam"
+    return name if int(cfg.train.seed) == 0 else f"{name}-s{int(cfg.train.seed)}"
+
+
+def validate_names(cfg: Config) -> None:
+    """Model, loss and camera layout must be known names (one-line :class:`BevbenchError` listing valid ones)."""
+    from bevbench.models import MODELS
+    from bevbench.training.losses import LOSSES
+
+    if cfg.model.name not in MODELS:
+        raise unknown_name("model", cfg.model.name, MODELS)
+    if cfg.train.loss not in LOSSES:
+        raise unknown_name("loss", cfg.train.loss, LOSSES)
+    if not cfg.loader.camera_names and cfg.loader.cameras not in CAMERA_LAYOUTS:
+        raise unknown_name("cameras", str(cfg.loader.cameras), [str(k) for k in CAMERA_LAYOUTS])
+
+
+def run_tags(cfg: Config, extra: dict[str, Any] | None = None) -> dict[str, str]:
+    """MLflow tags of a training run: model, loss, cameras, seed, preset, bev_channels (+ ``extra``)."""
+    from bevbench.training.module import n_cameras
+
+    tags = {"model": cfg.model.name, "loss": cfg.train.loss, "cameras": str(n_cameras(cfg)), "seed": str(cfg.train.seed), "preset": cfg.preset}
+    tags["bev_channels"] = ",".join(cfg.bev.channels)
+    tags.update({str(k): str(v) for k, v in (extra or {}).items()})
+    return tags
+
+
+def _devices(value: str | int) -> str | int | list[int]:
+    text = str(value).strip()
+    if text.lstrip("-").isdigit():
+        return int(text)
+    if "," in text:
+        try:
+            return [int(v) for v in text.split(",") if v.strip()]
+        except ValueError as exc:
+            raise BevbenchError(f"bad device list {text!r}", field="train.devices") from exc
+    return text
+
+
+def validate_precision(cfg: Config) -> str:
+    """``train.precision`` checked against :data:`PRECISIONS` and the accelerator (fp16 AMP needs a GPU)."""
+    precision = str(cfg.train.precision).strip()
+    if precision not in PRECISIONS:
+        raise BevbenchError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}", field="train.precision")
+    if precision.startswith("16") and str(cfg.train.accelerator).strip() == "cpu":
+        raise BevbenchError(f"{precision} (float16) needs a GPU; on CPU use bf16-mixed or 32-true", field="train.precision")
+    return precision
+
+
+
+def seed(cfg: Config) -> None:
+    """Seed Python, numpy and torch (and the loader workers) from ``train.seed``; deterministic algorithms on request."""
+    import lightning as L
+    import torch
+
+    L.seed_everything(int(cfg.train.seed), workers=True, verbose=False)
+    if cfg.train.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+
