@@ -1,32 +1,26 @@
-"""Layering: lower layers never import higher ones (read from the source's AST, so lazy imports count too).
+"""Layering and size of the package's modules.
 
-geometry / io / calibration / errors / config -> towns -> render -> data, record -> models, training
--> sweep, report, robustness -> commands, cli; a top-level ``<layer>_<part>.py`` belongs to ``<layer>``.
-In particular nothing under ``bevbench/render`` or ``bevbench/towns`` imports ``bevbench.data``.
+The layers themselves are pyproject.toml's import contract (``[tool.importlinter]``, checked by
+``tests/test_import_contracts.py``): cli -> commands -> robustness | sweep -> report -> training | record -> data ->
+render -> towns -> config -> models -> the base modules. Here: every top-level module or package of bevbench has a
+layer there, two rules spelled out on the source's AST (lazy imports count too), and no module over 500 lines.
 """
 import ast
+import tomllib
 from pathlib import Path
 
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "bevbench"
-
-#: rank of each top-level module / sub-package of bevbench; a module may import only ranks <= its own
-LAYERS = {
-    "errors": 0, "io": 0, "calibration": 0, "geometry": 0, "config": 0, "console": 0, "proctree": 0,
-    "towns": 1,
-    "render": 2,
-    "data": 3, "record": 3,
-    "models": 4, "training": 4,
-    "sweep": 5, "report": 5, "robustness": 5,
-    "commands": 6, "cli": 6,
-}
+PYPROJECT = PACKAGE.parent / "pyproject.toml"
+MAX_LINES = 500
 
 
-def layer_of(name: str) -> int | None:
-    """Rank of the top-level bevbench module or package ``name``; ``<layer>_<part>`` modules (``sweep_plan``)
-    are part of ``<layer>``. None when unplaced."""
-    return LAYERS.get(name, LAYERS.get(name.split("_")[0]))
+def contract_layers() -> list[list[str]]:
+    """The top-level layers contract of pyproject.toml, top to bottom: each layer's module names (``a | b``)."""
+    contracts = tomllib.loads(PYPROJECT.read_text())["tool"]["importlinter"]["contracts"]
+    (main,) = [c for c in contracts if c["type"] == "layers" and not c.get("containers")]
+    return [[m.strip() for m in layer.replace(":", "|").split("|")] for layer in main["layers"]]
 
 
 def imported_modules(source: str, module: str) -> list[str]:
@@ -45,15 +39,9 @@ def imported_modules(source: str, module: str) -> list[str]:
     return out
 
 
-def layer_violations(source: str, module: str) -> list[str]:
-    """The imports of ``module`` that reach a higher layer than its own."""
-    own = layer_of(module.split(".")[1])
-    bad = []
-    for name in imported_modules(source, module):
-        parts = name.split(".")
-        if parts[0] == "bevbench" and len(parts) > 1 and (layer_of(parts[1]) or 0) > own:
-            bad.append(name)
-    return bad
+def imports_of(source: str, module: str, target: str) -> list[str]:
+    """The imports of ``module`` that reach ``target`` (``bevbench.data``) or anything inside it."""
+    return [n for n in imported_modules(source, module) if n == target or n.startswith(target + ".")]
 
 
 def _modules():
@@ -66,27 +54,28 @@ def _modules():
             yield f, ".".join(parts)
 
 
-def test_every_package_module_has_a_layer():
-    unplaced = {m.split(".")[1] for _, m in _modules() if layer_of(m.split(".")[1]) is None}
-    assert not unplaced, f"add {sorted(unplaced)} to LAYERS in tests/test_layering.py (and to DESIGN.md's layering)"
+def test_every_top_level_module_has_a_layer():
+    placed = [m for layer in contract_layers() for m in layer]
+    assert len(placed) == len(set(placed)), placed
+    top = {f"bevbench.{m.split('.')[1]}" for _, m in _modules()}
+    assert not top - set(placed), f"add {sorted(top - set(placed))} to the layers of pyproject.toml's [tool.importlinter]"
+    assert not set(placed) - top, f"pyproject.toml's layers name modules that do not exist: {sorted(set(placed) - top)}"
 
 
-def test_render_and_towns_never_import_data():
-    files = [(f, m) for f, m in _modules() if m.split(".")[1] in ("render", "towns")]
-    assert len(files) >= 10
-    bad = {m: [n for n in imported_modules(f.read_text(), m) if n == "bevbench.data" or n.startswith("bevbench.data.")]
-           for f, m in files}
+def test_config_sits_above_models():
+    # config builds the models' config sections (it may import bevbench.models); models take duck-typed objects
+    order = [i for i, layer in enumerate(contract_layers()) for m in layer if m in ("bevbench.config", "bevbench.models")]
+    assert len(order) == 2 and order[0] < order[1]
+
+
+@pytest.mark.parametrize("below,above", [(("render", "towns"), "bevbench.data"), (("models",), "bevbench.config")])
+def test_lower_packages_never_import_these(below, above):
+    """Nothing under bevbench/render or bevbench/towns imports bevbench.data; nothing under bevbench/models
+    imports bevbench.config (TYPE_CHECKING imports included)."""
+    files = [(f, m) for f, m in _modules() if m.split(".")[1] in below]
+    assert len(files) >= 3
+    bad = {m: imports_of(f.read_text(), m, above) for f, m in files}
     assert not {m: b for m, b in bad.items() if b}
-
-
-def test_no_module_imports_a_higher_layer():
-    bad = {m: layer_violations(f.read_text(), m) for f, m in _modules()}
-    assert not {m: b for m, b in bad.items() if b}
-
-
-def test_parts_of_a_layer_share_its_rank():
-    assert layer_of("sweep_plan") == LAYERS["sweep"] and layer_of("render") == LAYERS["render"] and layer_of("zzz") is None
-    assert layer_violations("from bevbench.sweep_plan import x", "bevbench.training.run")
 
 
 @pytest.mark.parametrize("source", [
@@ -99,10 +88,18 @@ def test_parts_of_a_layer_share_its_rank():
 ])
 def test_the_check_sees_every_form_of_import(source):
     # a render module importing the data layer, in every spelling, is caught
-    assert layer_violations(source, "bevbench.render.sky"), source
+    assert imports_of(source, "bevbench.render.sky", "bevbench.data"), source
 
 
 def test_the_check_allows_lower_layers():
     src = "from bevbench.towns.town import Town\nfrom bevbench.geometry import BevGrid\nfrom . import materials\n"
     assert imported_modules(src, "bevbench.render.sky")[-1] == "bevbench.render.materials"
-    assert not layer_violations(src, "bevbench.render.sky")
+    assert not imports_of(src, "bevbench.render.sky", "bevbench.data")
+    assert not imports_of("from bevbench.database import x", "bevbench.render.sky", "bevbench.data")
+
+
+def test_no_module_is_over_500_lines():
+    sizes = {str(f.relative_to(PACKAGE.parent)): len(f.read_text().splitlines()) for f in PACKAGE.rglob("*.py")}
+    assert len(sizes) > 50
+    over = {f: n for f, n in sorted(sizes.items()) if n > MAX_LINES}
+    assert not over, f"split these by idea (at most {MAX_LINES} lines per module): {over}"

@@ -205,7 +205,7 @@ def evaluate_models(
     from bevbench.data.datamodule import BevDataModule
     from bevbench.data.dataset import finalize_batch
     from bevbench.training.metrics import BevIoU
-    from bevbench.training.run import routes_for
+    from bevbench.training.evaluation import routes_for
 
     if frames < 0:
         raise BevbenchError(f"must be >= 0, got {frames}", field="--frames")

@@ -113,7 +113,7 @@ def run_robustness(
     from bevbench.report.build import find_data_dir
     from bevbench.report.data import load_sweep
     from bevbench.robustness import outputs
-    from bevbench.training.run import routes_for
+    from bevbench.training.evaluation import routes_for
 
     sel = selection or cat.make_selection()
     precision = check_precision(precision)
