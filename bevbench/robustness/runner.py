@@ -54,10 +54,7 @@ def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
     all is a :class:`BevbenchError`."""
     from bevbench.data.datamodule import camera_names
     from bevbench.report import tables as T
-    try:
-        from bevbench.report.inference import find_checkpoint
-    except ImportError:  # older layout: everything in build.py
-        from bevbench.report.build import find_checkpoint  # type: ignore[attr-defined,no-redef]
+    from bevbench.report.inference import find_checkpoint
     from bevbench.training.module import load_checkpoint
 
     out, missing = [], []
