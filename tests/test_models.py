@@ -11,7 +11,8 @@ from torchvision.ops import sigmoid_focal_loss
 from bevbench.config import PRESETS, apply_overrides, resolve
 from bevbench.errors import BevbenchError
 from bevbench.geometry import carla_matrix, intrinsics_from_fov, pixel_rays_ego
-from bevbench.models import MODELS, build_model, count_parameters
+from bevbench.config.model import canonical_key, set_model_key
+from bevbench.models import build_model, count_parameters, names
 from bevbench.models.cvt import feature_rays
 
 CFG = resolve("smoke")
@@ -40,10 +41,11 @@ def make_batch(n: int, b: int = 1, seed: int = 0) -> dict:
 
 
 def model_cfg(name: str, **kw):
+    """The smoke preset's model section for model ``name`` with ``model.<key>`` overrides (old flat names too)."""
     cfg = copy.deepcopy(CFG.model)
     cfg.name = name
     for k, v in kw.items():
-        setattr(cfg, k, v)
+        set_model_key(cfg, canonical_key(f"model.{k}"), v)
     return cfg
 
 
@@ -79,12 +81,14 @@ def train_steps(model, batch, steps: int = 3) -> list[float]:
 
 
 def test_registry_and_unknown_name():
-    assert MODELS == ("cvt", "unet")
-    with pytest.raises(BevbenchError, match=r"model\.name.*'resnet'.*cvt, unet"):
-        build_model(model_cfg("resnet"), CFG.bev, 4, (H, W))
-    with pytest.raises(BevbenchError, match="model.trajectory"):
+    assert {"cvt", "unet"} <= set(names())
+    bad = model_cfg("cvt")
+    bad.name = "resnet"
+    with pytest.raises(BevbenchError, match=r"model\.name.*'resnet'.*cvt.*unet"):
+        build_model(bad, CFG.bev, 4, (H, W))
+    with pytest.raises(BevbenchError, match="model.cvt.trajectory"):
         build_model(model_cfg("cvt", trajectory="lidar"), CFG.bev, 4, (H, W))
-    with pytest.raises(BevbenchError, match="model.dim"):
+    with pytest.raises(BevbenchError, match="model.cvt.dim"):
         build_model(model_cfg("cvt", dim=30, heads=4), CFG.bev, 4, (H, W))
 
 
@@ -160,7 +164,7 @@ def test_cvt_non_square_grid_and_parameter_budget():
     assert out.shape == (1, 3, 48, 40)
     for variant, lo, hi in (("study", 2.3e6, 2.45e6), ("fast", 1.95e6, 2.05e6)):  # docs/models.md: 2.36 M, 2.00 M
         paper = resolve("paper", {"model.variant": variant})
-        full = build_model(paper.model, paper.bev, 4, (paper.loader.image_height, paper.loader.image_width))
+        full = build_model(paper.model, paper.bev, 4, (paper.loader.image_height, paper.loader.image_width), init_weights=False)
         assert lo < count_parameters(full) < hi, variant  # backbone 1.33 M + CVT head
         assert count_parameters(full.backbone) == 1_329_260  # taps (2, 4) and (3, 4) keep the same four blocks
 
@@ -169,36 +173,41 @@ def test_paper_preset_is_the_study_protocol():
     cfg = resolve("paper")
     m, t = cfg.model, cfg.train
     assert (cfg.loader.image_height, cfg.loader.image_width) == (144, 256)  # the renders, no resize
-    assert (m.variant, m.cvt_image_height, m.cvt_image_width) == ("study", 0, 0)
-    assert m.cvt_taps == [2, 4] and m.cvt_refine_blocks == 2  # official reduction_2 / reduction_4, middle [2, 2]
-    assert (m.dim, m.heads, m.bev_query, m.decoder_channels) == (128, 4, 24, [128, 128, 64])
-    assert (cfg.bev.height, cfg.bev.width) == (192, 192) and m.bev_query * 2 ** len(m.decoder_channels) == 192
+    assert (m.backbone, m.pretrained) == ("efficientnet_b4", "imagenet")  # the study's ImageNet-pretrained B4
+    c = m.cvt
+    assert (m.variant, c.image_height, c.image_width) == ("study", 0, 0)
+    assert c.taps == [2, 4] and c.refine_blocks == 2  # official reduction_2 / reduction_4, middle [2, 2]
+    assert (c.dim, c.heads, c.bev_query, c.decoder_channels) == (128, 4, 24, [128, 128, 64])
+    assert (cfg.bev.height, cfg.bev.width) == (192, 192) and c.bev_query * 2 ** len(c.decoder_channels) == 192
     assert (t.lr, t.weight_decay, t.pct_start, t.div_factor, t.final_div_factor, t.epochs) == (4e-3, 1e-7, 0.3, 10, 10, 50)
     assert resolve("paper").to_dict() == resolve("paper", {"model.variant": "study"}).to_dict()
-    model = build_model(m, cfg.bev, 4, (144, 256))
+    model = build_model(m, cfg.bev, 4, (144, 256), init_weights=False)  # no hub here: the architecture only
     assert model.backbone.reductions == [4, 16] and model.backbone.channels == [32, 112] and model.input_hw is None
 
 
 def test_model_variant_is_a_bundle_explicit_keys_win():
     fast = resolve("paper", {"model.variant": "fast"})
-    assert (fast.model.cvt_image_height, fast.model.cvt_image_width) == (112, 200)
-    assert fast.model.cvt_taps == [3, 4] and fast.model.decoder_channels == [64, 32, 16]
+    assert (fast.model.cvt.image_height, fast.model.cvt.image_width) == (112, 200)
+    assert fast.model.cvt.taps == [3, 4] and fast.model.cvt.decoder_channels == [64, 32, 16]
     assert (fast.loader.image_height, fast.loader.image_width) == (144, 256)  # the data is the same
     assert fast.flat()["model.variant"] == "fast"  # the logged config names the variant and its values
     quick = resolve("quick")  # the quick preset uses the fast variant; its own keys apply on top
-    assert quick.model.variant == "fast" and quick.model.cvt_taps == [3, 4]
-    assert quick.model.decoder_channels == PRESETS["quick"]["model.decoder_channels"]  # not the variant's [64, 32, 16]
-    mixed = resolve("quick", {"model.cvt_taps": "2,4"})  # an explicit key overrides the variant's value
-    assert mixed.model.variant == "fast" and mixed.model.cvt_taps == [2, 4] and mixed.model.cvt_image_width == 200
+    assert quick.model.variant == "fast" and quick.model.cvt.taps == [3, 4]
+    assert quick.model.cvt.decoder_channels == PRESETS["quick"]["model.cvt.decoder_channels"]  # not the variant's [64, 32, 16]
+    mixed = resolve("quick", {"model.cvt.taps": "2,4"})  # an explicit key overrides the variant's value
+    assert mixed.model.variant == "fast" and mixed.model.cvt.taps == [2, 4] and mixed.model.cvt.image_width == 200
+    legacy = resolve("quick", {"model.cvt_taps": "2,4"})  # the key's name before the registry still works
+    assert legacy.to_dict() == mixed.to_dict()
     study = resolve("quick", {"model.variant": "study"})  # the user's variant beats the preset's
-    assert (study.model.variant, study.model.cvt_taps, study.model.cvt_image_height) == ("study", [2, 4], 0)
-    assert study.model.decoder_channels == quick.model.decoder_channels  # quick's own key still applies
+    assert (study.model.variant, study.model.cvt.taps, study.model.cvt.image_height) == ("study", [2, 4], 0)
+    assert study.model.cvt.decoder_channels == quick.model.cvt.decoder_channels  # quick's own key still applies
     switched = apply_overrides(quick, {"model.variant": "study"})  # e.g. a sweep entry: the whole bundle switches
-    assert (switched.model.cvt_taps, switched.model.cvt_image_width, switched.model.decoder_channels) == ([2, 4], 0, [128, 128, 64])
+    c = switched.model.cvt
+    assert (c.taps, c.image_width, c.decoder_channels) == ([2, 4], 0, [128, 128, 64])
     assert apply_overrides(CFG, {"model.variant": "study"}).to_dict() == CFG.to_dict()  # same variant: no change
     with pytest.raises(BevbenchError, match=r"model\.variant.*'turbo'.*fast, study"):
         resolve("paper", {"model.variant": "turbo"})
-    with pytest.raises(BevbenchError, match="model.cvt_image_height"):
+    with pytest.raises(BevbenchError, match="model.cvt.image_height"):
         build_model(model_cfg("cvt", cvt_image_height=32, cvt_image_width=0), CFG.bev, 4, (H, W))
 
 

@@ -17,6 +17,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--preset", default="quick", help="smoke | quick | paper (default quick)")
     p.add_argument("--data", default=None, metavar="DIR", help="dataset folder (default data/<preset>)")
+    p.add_argument("--grid", default=None, metavar="NAME", help="named grid: study (default) | extended (+ the lift model)")
     p.add_argument("--only", nargs="+", metavar="NAME", help="sweep only these models, e.g. cvt-l1-4cam unet-l1-4cam")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
     p.add_argument("--workers", type=int, default=None, help="generator worker processes (default: the preset's)")
@@ -32,15 +33,17 @@ def run(args: argparse.Namespace) -> int:
     from bevbench.config import resolve
     from bevbench.data.generate import generate_dataset
     from bevbench.report.build import build_report
+    from bevbench.commands.sweep import grid_override
     from bevbench.sweep import run_sweep
 
     console = Console(stderr=True)
-    cfg = resolve(args.preset)
+    user = grid_override(args.grid)
+    cfg = resolve(args.preset, user)
     data = Path(args.data or f"data/{args.preset}")
     console.rule(f"1/3 generate {data} (preset {args.preset})")
     generate_dataset(cfg, data, workers=args.workers, console=console)
     console.rule("2/3 sweep")
-    summary = run_sweep(cfg, data, only=args.only, tracking_uri=args.tracking_uri, console=console)
+    summary = run_sweep(cfg, data, only=args.only, overrides=user, tracking_uri=args.tracking_uri, console=console)
     console.rule("3/3 report")
     for town in ("Town01", "Town02"):
         result = build_report(town, sweep_id=summary["parent_run_id"], data_dir=data, tracking_uri=args.tracking_uri, progress=True)

@@ -21,6 +21,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("--preset", default="paper", help="smoke | quick | paper (default: paper, the study's protocol)")
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (format v1)")
+    p.add_argument("--grid", default=None, metavar="NAME",
+                   help="named grid: study (default: the study's six models) | extended (the six + lift-focal-3cam, "
+                   "lift-focal-4cam, lift-l1-4cam); sweep.grid=[...] sets any other")
     p.add_argument("--only", nargs="+", metavar="NAME", help="run only these grid entries, e.g. cvt-l1-4cam")
     p.add_argument("--seeds", nargs="+", type=int, metavar="S", help="seeds (the grid is repeated per seed)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
@@ -38,6 +41,18 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def grid_override(name: str | None) -> dict:
+    """``--grid NAME`` as the override ``sweep.grid`` (the named grid's entries); None: nothing."""
+    if name is None:
+        return {}
+    from bevbench.config import GRIDS
+    from bevbench.errors import unknown_name
+
+    if name not in GRIDS:
+        raise unknown_name("--grid", name, list(GRIDS))
+    return {"sweep.grid": [dict(e) for e in GRIDS[name]]}
+
+
 def run(args: argparse.Namespace) -> int:
     import signal
     import threading
@@ -46,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
     from bevbench.config import parse_set_args, resolve
 
-    user = {**loader_overrides(args), **parse_set_args([item for group in args.set for item in group])}
+    user = {**loader_overrides(args), **grid_override(args.grid), **parse_set_args([item for group in args.set for item in group])}
     if args.seeds:
         user["sweep.seeds"] = ",".join(str(s) for s in args.seeds)
     hardware = {key: getattr(args, flag) for flag, key in HARDWARE_FLAGS.items() if getattr(args, flag) is not None}

@@ -11,6 +11,7 @@ import copy
 import dataclasses
 from typing import Any
 
+from bevbench.config.model import canonical_key, check_model_common, set_model_key
 from bevbench.config.parse import _set_field, validate_channels
 from bevbench.config.presets import PRESETS, VARIANT_KEY, VARIANTS
 from bevbench.config.schema import Config
@@ -48,12 +49,17 @@ def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
         if key == "preset":
             cfg.preset = value
             continue
+        key = canonical_key(key)
         section_name, _, name = key.partition(".")
+        if section_name == "model" and name:
+            set_model_key(cfg.model, key, value)
+            continue
         section = getattr(cfg, section_name, None)
         if not name or section is None or not dataclasses.is_dataclass(section):
             raise BevbenchError("unknown config key (expected section.key)", field=key)
         _set_field(section, name, value, key)
     cfg.bev.channels = validate_channels(cfg.bev.channels)
+    check_model_common(cfg.model)
     return cfg
 
 

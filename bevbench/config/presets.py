@@ -18,20 +18,33 @@ STUDY_GRID: list[dict[str, Any]] = [
     {"model": "unet", "cameras": 4, "loss": "focal"},
     {"model": "unet", "cameras": 4, "loss": "l1"},
 ]
+#: The extended grid (``bevbench sweep --grid extended``): the study's six, then the calibrated lifting model
+#: (``lift``, bevbench/models/lift.py) at the CVT's camera layouts and losses: beyond the study, its rows have no
+#: study reference.
+EXTENDED_GRID: list[dict[str, Any]] = [
+    *STUDY_GRID,
+    {"model": "lift", "cameras": 3, "loss": "focal"},
+    {"model": "lift", "cameras": 4, "loss": "focal"},
+    {"model": "lift", "cameras": 4, "loss": "l1"},
+]
+#: Named grids of ``bevbench sweep --grid`` (the default is the study's).
+GRIDS: dict[str, list[dict[str, Any]]] = {"study": STUDY_GRID, "extended": EXTENDED_GRID}
+#: The study's two architectures (its findings F1-F7 compare them): the model names of the study grid.
+STUDY_MODELS: tuple[str, ...] = tuple(dict.fromkeys(e["model"] for e in STUDY_GRID))
 
 
 #: The config key naming a model variant.
 VARIANT_KEY = "model.variant"
 #: Named model variants: bundles of dotted-key deltas from the defaults (docs/models.md has what each costs and
 #: saves). ``study`` is the study / official CVT (the defaults); ``fast`` the CPU-oriented choices. Both affect
-#: the CVT only (the UNet resizes its input to ``model.unet_input_*`` whatever the variant).
+#: the CVT only (the UNet resizes its input to ``model.unet.input_*`` whatever the variant).
 MODEL_VARIANTS: dict[str, dict[str, Any]] = {
     "study": {},
     "fast": {
-        "model.cvt_image_height": 112,  # the CVT resizes the 256 x 144 camera images to 200 x 112 (same aspect)
-        "model.cvt_image_width": 200,
-        "model.cvt_taps": [3, 4],  # stride 8 / 56 ch instead of the official stride 4 / 32 ch (4x fewer keys)
-        "model.decoder_channels": [64, 32, 16],  # instead of the official 128-128-64 (the 192 x 192 stage)
+        "model.cvt.image_height": 112,  # the CVT resizes the 256 x 144 camera images to 200 x 112 (same aspect)
+        "model.cvt.image_width": 200,
+        "model.cvt.taps": [3, 4],  # stride 8 (B4: 56 ch) instead of the official stride 4 (B4: 32 ch): 4x fewer keys
+        "model.cvt.decoder_channels": [64, 32, 16],  # instead of the official 128-128-64 (the 192 x 192 stage)
     },
 }
 #: The config key naming a data variant.
@@ -55,6 +68,8 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {VARIANT_KEY: MODEL_VARIANTS, D
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "model.variant": "study",  # 256 x 144 camera images, official CVT scales and decoder, 50 epochs
+        "model.backbone": "efficientnet_b4",  # the study's backbone with its ImageNet weights (timm's hub)
+        "model.pretrained": "imagenet",
     },
     "quick": {
         "generate.frames_train": 3600,
@@ -71,13 +86,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         # the study's fixed 0.5 threshold; weight 3 puts a 1/3 posterior above the loss's decision point (1/4)
         "train.pos_weights": [1.0, 3.0, 1.0],
         "model.variant": "fast",  # CPU-oriented CVT: 200 x 112 inside, stride-8 taps (docs/models.md)
+        # the quick protocol's one difference from the study's weights (docs/models.md, "Backbone weights"): the
+        # study's EfficientNet-B4 ImageNet weights need a model hub; Google's EfficientNet-Lite0 ImageNet weights
+        # install from the package index with bevbench itself (and cost 4.5 instead of 22 ms per 200 x 112 image)
+        "model.backbone": "tf_efficientnet_lite0",
+        "model.pretrained": "imagenet",
         # the study's BEV grid (192 x 192 at 0.2 m/px, lanes 2 px wide under the study labels): at 0.4 m/px the
         # 0.4 m lane lines were 1-px dashes and no model learned them in 250 steps (docs/training.md)
-        "model.dim": 64,
-        "model.bev_query": 24,
-        "model.decoder_channels": [32, 16, 16],  # 24 -> 192 = the study's BEV grid
-        "model.unet_input_height": 128,
-        "model.unet_input_width": 128,
+        "model.cvt.dim": 64,
+        "model.cvt.bev_query": 24,
+        "model.cvt.decoder_channels": [32, 16, 16],  # 24 -> 192 = the study's BEV grid
+        "model.unet.input_height": 128,
+        "model.unet.input_width": 128,
     },
     "smoke": {
         "generate.train": "Town01:01-02",
@@ -100,13 +120,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "bev.trajectory_radius_px": 1,
         "train.epochs": 1,
         "train.max_steps": 4,
-        "model.dim": 32,
-        "model.heads": 2,
-        "model.bev_query": 12,
-        "model.cvt_refine_blocks": 1,
-        "model.decoder_channels": [16, 16],  # 12 -> 48 = the smoke BEV grid
-        "model.unet_input_height": 64,
-        "model.unet_input_width": 64,
-        "model.unet_decoder_channels": [64, 32, 16, 16, 8],
+        "model.pretrained": "none",  # random weights: the tests' tiny models learn nothing either way
+        "model.cvt.dim": 32,
+        "model.cvt.heads": 2,
+        "model.cvt.bev_query": 12,
+        "model.cvt.refine_blocks": 1,
+        "model.cvt.decoder_channels": [16, 16],  # 12 -> 48 = the smoke BEV grid
+        "model.unet.input_height": 64,
+        "model.unet.input_width": 64,
+        "model.unet.decoder_channels": [64, 32, 16, 16, 8],
     },
 }

@@ -12,6 +12,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from bevbench.config.model import ModelConfig, load_model_section
 from bevbench.config.parse import _set_field, validate_channels
 from bevbench.config.presets import STUDY_GRID
 from bevbench.errors import BevbenchError
@@ -147,35 +148,6 @@ class LoaderConfig:
 
 
 @dataclass
-class ModelConfig:
-    """Network choice and its hyper-parameters (both models share the backbone factory)."""
-
-    name: str = "cvt"  # "cvt" | "unet"
-    # named bundle of deltas (MODEL_VARIANTS, applied by resolve() before the preset's and the user's keys):
-    # "study" = the study / official CVT (these defaults) | "fast" = the CPU-oriented choices (docs/models.md)
-    variant: str = "study"
-    backbone: str = "efficientnet_b4"
-    pretrained_file: str = ""  # local weights file for the backbone; empty: random init, never a download
-    trajectory: str = "query"  # CVT trajectory conditioning: "query" (fuse into BEV queries) | "camera"
-    dim: int = 128  # CVT embedding width
-    heads: int = 4
-    bev_query: int = 24  # CVT learned BEV query side (cells); decoder upsamples to the BEV grid
-    unet_input_height: int = 192  # UNet: common size every camera image and the trajectory are resized to
-    unet_input_width: int = 192
-    # CVT input size: 0 x 0 = the camera images as the loader gives them (study: 256 x 144, no resize); else the
-    # CVT resizes them to this inside its forward (K stays in loader pixels; the UNet is not affected)
-    cvt_image_height: int = 0
-    cvt_image_width: int = 0
-    # backbone taps (bevbench/models/backbone.py indexing): official CVT 2 = stride 4 / 32 ch and 4 = stride 16 /
-    # 112 ch of EfficientNet-B4 (the fast variant taps 3 = stride 8 / 56 ch instead)
-    cvt_taps: list[int] = field(default_factory=lambda: [2, 4])  # one cross-view attention scale per tap
-    cvt_refine_blocks: int = 2  # ResNet bottlenecks after each scale's attention (official middle: [2, 2])
-    decoder_channels: list[int] = field(default_factory=lambda: [128, 128, 64])  # CVT: one x2 upsampling each
-    unet_taps: list[int] = field(default_factory=lambda: [1, 2, 3, 5, 7])  # strides 2, 4, 8, 16, 32
-    unet_decoder_channels: list[int] = field(default_factory=lambda: [256, 128, 64, 32, 16])  # deepest first
-
-
-@dataclass
 class TrainConfig:
     """Optimisation, losses, metrics, hardware and tracking."""
 
@@ -189,6 +161,11 @@ class TrainConfig:
     max_steps: int = -1
     max_time_min: float = 0.0  # 0: no wall-clock limit
     lr: float = 4e-3
+    # the backbone's learning rate is lr x this (1: one rate for the whole network, the study / official CVT)
+    backbone_lr_scale: float = 1.0
+    # probability that a training sample's route raster is blanked (0: never, the study). A lever against the
+    # route-raster shortcut (docs/training.md, "Vision levers"); evaluation always sees the raster
+    route_dropout: float = 0.0
     weight_decay: float = 1e-7
     grad_clip: float = 5.0
     pct_start: float = 0.3
@@ -277,8 +254,12 @@ class Config:
     record: RecordConfig = field(default_factory=RecordConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain nested dict (JSON-able)."""
-        return dataclasses.asdict(self)
+        """Plain nested dict (JSON-able); ``model`` with one nested dict per registered model's section."""
+        out = {f.name: (self.model.to_dict() if f.name == "model" else dataclasses.asdict(getattr(self, f.name))
+                        if dataclasses.is_dataclass(getattr(self, f.name)) else copy.deepcopy(getattr(self, f.name)))
+               for f in dataclasses.fields(self)}
+        out["rig"] = [dataclasses.asdict(c) for c in self.rig]
+        return out
 
     def flat(self) -> dict[str, Any]:
         """Flattened ``section.key -> value`` dict, e.g. for ``mlflow.log_params``."""
@@ -306,6 +287,8 @@ class Config:
                 cfg.rig = [CameraConfig(**c) for c in value]
             elif key == "preset":
                 cfg.preset = value
+            elif key == "model":
+                load_model_section(cfg.model, value)
             else:
                 section = getattr(cfg, key, None)
                 if section is None or not dataclasses.is_dataclass(section):

@@ -1,23 +1,30 @@
-"""Models: one factory over the Cross-View Transformer and the UNet baseline (both on the shared backbone).
+"""Models: the registry's built-in model files and one factory over them (all on the shared timm backbone).
 
-``build_model(cfg.model, cfg.bev, n_cameras, (H, W))`` returns an ``nn.Module`` whose ``forward(batch)`` maps the
-batch dict (``images [B,N,3,H,W]``, ``intrinsics [B,N,3,3]``, ``extrinsics [B,N,4,4]``, ``trajectory [B,1,h,w]``)
-to logits ``[B,C,h,w]`` (one per ``cfg.bev.channels``: road, lane, route, optionally vehicle, pedestrian) on the BEV
-grid of ``cfg.bev``. torch/timm are imported lazily.
+``build_model(cfg.model, cfg.bev, n_cameras, (H, W))`` returns the ``nn.Module`` of the registered model
+``cfg.model.name`` (:mod:`bevbench.models.registry`), whose ``forward(batch)`` maps the batch dict (``images
+[B,N,3,H,W]``, ``intrinsics [B,N,3,3]``, ``extrinsics [B,N,4,4]``, ``trajectory [B,1,h,w]``) to logits
+``[B,C,h,w]`` (one per ``cfg.bev.channels``: road, lane, route, optionally vehicle, pedestrian) on the BEV grid of
+``cfg.bev``. The model's own options are the section ``cfg.model.<name>`` (its registered dataclass).
+
+Adding a model: one file here that registers itself (``@register_model("name", config=NameConfig)`` on its
+builder) and one import line in :func:`register_builtin_models`. Importing this package is cheap: the model files
+(torch, timm) are imported when the registry is first asked for its models.
 """
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Sequence
 
-from bevbench.errors import BevbenchError, unknown_name
+from bevbench.errors import BevbenchError
+from bevbench.models.registry import BuildSpec, get, names, register_model, specs
 
 if TYPE_CHECKING:  # pragma: no cover
     from torch import nn
 
-#: Valid ``model.name`` values.
-MODELS = ("cvt", "unet")
-#: Valid ``model.trajectory`` values (CVT trajectory conditioning).
-TRAJECTORY_MODES = ("query", "camera")
+
+def register_builtin_models() -> None:
+    """Import the built-in model files: each one's ``@register_model`` runs on import (one line per model)."""
+    from bevbench.models import cvt  # noqa: F401  Cross-View Transformer (the study)
+    from bevbench.models import unet  # noqa: F401  UNet baseline (the study)
 
 
 def count_parameters(model: "nn.Module") -> int:
@@ -25,45 +32,15 @@ def count_parameters(model: "nn.Module") -> int:
     return int(sum(p.numel() for p in model.parameters()))
 
 
-def build_backbone(name: str = "efficientnet_b4", *, pretrained_file: str = "", in_chans: int = 3,
+def build_backbone(name: str = "efficientnet_b4", *, pretrained: str = "none", in_chans: int = 3,
                    out_indices: Sequence[int] = (2, 4)) -> "nn.Module":
     """Truncated timm backbone; see :func:`bevbench.models.backbone.build_backbone`."""
     from bevbench.models.backbone import build_backbone as _build
 
-    return _build(name, pretrained_file=pretrained_file, in_chans=in_chans, out_indices=out_indices)
+    return _build(name, pretrained=pretrained, in_chans=in_chans, out_indices=out_indices)
 
 
-def _check(model_cfg: Any, bev_cfg: Any, n_cameras: int, image_size: tuple[int, int]) -> None:
-    def positive_list(values, key: str) -> None:
-        if not values or any(int(v) <= 0 for v in values):
-            raise BevbenchError(f"needs a non-empty list of positive integers, got {values!r}", field=key)
-
-    if model_cfg.name == "cvt":
-        if model_cfg.trajectory not in TRAJECTORY_MODES:
-            raise unknown_name("model.trajectory", model_cfg.trajectory, TRAJECTORY_MODES)
-        if model_cfg.dim <= 0 or model_cfg.heads <= 0 or model_cfg.dim % model_cfg.heads:
-            raise BevbenchError(f"dim {model_cfg.dim} must be a positive multiple of heads {model_cfg.heads}",
-                                field="model.dim")
-        if model_cfg.dim % 4:
-            raise BevbenchError(f"dim {model_cfg.dim} must be a multiple of 4 (bottleneck width dim/4)",
-                                field="model.dim")
-        if model_cfg.bev_query <= 0:
-            raise BevbenchError(f"must be positive, got {model_cfg.bev_query}", field="model.bev_query")
-        if model_cfg.cvt_refine_blocks < 0:
-            raise BevbenchError("must be >= 0", field="model.cvt_refine_blocks")
-        positive_list(model_cfg.decoder_channels, "model.decoder_channels")
-        if not model_cfg.cvt_taps:
-            raise BevbenchError("needs at least one backbone tap", field="model.cvt_taps")
-        hw = (int(model_cfg.cvt_image_height), int(model_cfg.cvt_image_width))
-        if min(hw) < 0 or (min(hw) == 0) != (max(hw) == 0):
-            raise BevbenchError(f"CVT input size must be 0 x 0 (no resize) or both positive, got {hw[0]} x {hw[1]}",
-                                field="model.cvt_image_height")
-    else:
-        positive_list(model_cfg.unet_decoder_channels, "model.unet_decoder_channels")
-        if model_cfg.unet_input_height <= 0 or model_cfg.unet_input_width <= 0:
-            raise BevbenchError("UNet input size must be positive", field="model.unet_input_height")
-        if not model_cfg.unet_taps:
-            raise BevbenchError("needs at least one backbone tap", field="model.unet_taps")
+def _check(bev_cfg: Any, n_cameras: int, image_size: tuple[int, int]) -> None:
     if n_cameras <= 0:
         raise BevbenchError(f"needs at least one camera, got {n_cameras}", field="loader.cameras")
     if len(image_size) != 2 or min(image_size) <= 0:
@@ -72,50 +49,38 @@ def _check(model_cfg: Any, bev_cfg: Any, n_cameras: int, image_size: tuple[int, 
         raise BevbenchError("BEV grid size and resolution must be positive", field="bev.height")
 
 
-def build_model(model_cfg: Any, bev_cfg: Any, n_cameras: int,
-                image_size: tuple[int, int]) -> "nn.Module":
-    """The network named by ``model_cfg.name`` ("cvt" | "unet") for ``n_cameras`` images of ``image_size``
-    = (H, W) pixels and the BEV grid of ``bev_cfg``. ``forward(batch) -> logits [B,C,h,w]``, C = ``len(bev_cfg.channels)``.
-
-    The CVT works for any number of cameras at run time (``n_cameras`` is only checked); the UNet stacks exactly
-    ``n_cameras`` images. Unknown names or inconsistent fields raise :class:`BevbenchError` naming the field.
-    """
-    if model_cfg.name not in MODELS:
-        raise unknown_name("model.name", model_cfg.name, MODELS)
-    _check(model_cfg, bev_cfg, n_cameras, image_size)
+def build_spec(model_cfg: Any, bev_cfg: Any, n_cameras: int, image_size: tuple[int, int],
+               camera_names: Sequence[str] = (), *, init_weights: bool = True) -> BuildSpec:
+    """The :class:`BuildSpec` of ``model_cfg`` (a ``ModelConfig``: ``name``, ``backbone``, ``pretrained`` and one
+    section per registered model) for ``n_cameras`` images of ``image_size`` = (H, W) on the grid of ``bev_cfg``.
+    ``init_weights=False`` builds with random backbone weights whatever ``model.pretrained`` says (a checkpoint's
+    weights are loaded over them next: no weights file, hub or wheel is needed to load a trained run)."""
     from bevbench.geometry import BevGrid
 
+    spec = get(model_cfg.name)
+    _check(bev_cfg, n_cameras, image_size)
+    options = getattr(model_cfg, spec.name, None)
+    if options is None:
+        options = spec.config()
     grid = BevGrid(bev_cfg.height, bev_cfg.width, bev_cfg.resolution, bev_cfg.ego_offset_px)
-    if model_cfg.name == "cvt":
-        from bevbench.models.cvt import CrossViewTransformer
-
-        return CrossViewTransformer(
-            grid,
-            (int(image_size[0]), int(image_size[1])),
-            input_hw=(int(model_cfg.cvt_image_height), int(model_cfg.cvt_image_width)),
-            backbone=model_cfg.backbone,
-            pretrained_file=model_cfg.pretrained_file,
-            taps=tuple(int(t) for t in model_cfg.cvt_taps),
-            dim=model_cfg.dim,
-            heads=model_cfg.heads,
-            query_side=model_cfg.bev_query,
-            refine_blocks=model_cfg.cvt_refine_blocks,
-            decoder_channels=tuple(int(c) for c in model_cfg.decoder_channels),
-            trajectory=model_cfg.trajectory,
-            out_channels=len(bev_cfg.channels),
-        )
-    from bevbench.models.unet import UNet
-
-    return UNet(
-        grid,
-        n_cameras,
-        input_hw=(model_cfg.unet_input_height, model_cfg.unet_input_width),
-        backbone=model_cfg.backbone,
-        pretrained_file=model_cfg.pretrained_file,
-        taps=tuple(int(t) for t in model_cfg.unet_taps),
-        decoder_channels=tuple(int(c) for c in model_cfg.unet_decoder_channels),
-        out_channels=len(bev_cfg.channels),
-    )
+    build = BuildSpec(grid, (int(image_size[0]), int(image_size[1])), int(n_cameras), tuple(camera_names),
+                      len(bev_cfg.channels), str(model_cfg.backbone),
+                      str(model_cfg.pretrained) if init_weights else "none", options)
+    if spec.check is not None:
+        spec.check(options, build)
+    return build
 
 
-__all__ = ["MODELS", "TRAJECTORY_MODES", "build_model", "build_backbone", "count_parameters"]
+def build_model(model_cfg: Any, bev_cfg: Any, n_cameras: int, image_size: tuple[int, int],
+                camera_names: Sequence[str] = (), *, init_weights: bool = True) -> "nn.Module":
+    """The network of the registered model ``model_cfg.name`` for ``n_cameras`` images of ``image_size`` = (H, W)
+    pixels and the BEV grid of ``bev_cfg``. ``forward(batch) -> logits [B,C,h,w]``, C = ``len(bev_cfg.channels)``.
+
+    Unknown names or inconsistent options raise :class:`BevbenchError` naming the key (:func:`build_spec`).
+    """
+    build = build_spec(model_cfg, bev_cfg, n_cameras, image_size, camera_names, init_weights=init_weights)
+    return get(model_cfg.name).builder(build)
+
+
+__all__ = ["BuildSpec", "build_model", "build_spec", "build_backbone", "count_parameters", "get", "names",
+           "register_model", "register_builtin_models", "specs"]

@@ -28,14 +28,16 @@ d = (0, 0, -1) (straight down), embedded by the same W_img / W_cam as the real c
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torchvision.models.resnet import Bottleneck
 
+from bevbench.errors import BevbenchError, unknown_name
 from bevbench.geometry import UE4_TO_OPENCV, BevGrid
 from bevbench.models.backbone import build_backbone
+from bevbench.models.registry import BuildSpec, register_model
 
 #: Metres per unit of the BEV / pseudo-camera coordinates fed to the positional embeddings (conditioning only).
 POS_SCALE_M = 10.0
@@ -226,7 +228,7 @@ class CrossViewTransformer(nn.Module):
     Args: ``grid`` the BEV grid of targets/trajectory; ``image_hw`` the (H, W) of the input images (pixels);
     ``input_hw`` the (H', W') the images are resized to before the backbone ((0, 0): none, the study; the
     intrinsics stay in input-image pixels, since a feature cell covers the same rays at any image size);
-    ``backbone``/``pretrained_file``/``taps`` the shared backbone (tap indices, see backbone.py); ``dim``/``heads``
+    ``backbone``/``pretrained``/``taps`` the shared backbone (tap indices, see backbone.py); ``dim``/``heads``
     attention width; ``query_side`` qh (qw follows the grid's aspect); ``refine_blocks`` ResNet bottlenecks after
     each scale; ``decoder_channels`` one x2 upsampling block each; ``trajectory`` "query" | "camera".
     """
@@ -238,7 +240,7 @@ class CrossViewTransformer(nn.Module):
         *,
         input_hw: tuple[int, int] = (0, 0),
         backbone: str = "efficientnet_b4",
-        pretrained_file: str = "",
+        pretrained: str = "none",
         taps: tuple[int, ...] = (2, 4),
         dim: int = 128,
         heads: int = 4,
@@ -248,12 +250,14 @@ class CrossViewTransformer(nn.Module):
         trajectory: str = "query",
         out_channels: int = 3,
     ):
+        from torchvision.models.resnet import Bottleneck  # here, not at import: the registry loads this file cheaply
+
         super().__init__()
         if trajectory not in ("query", "camera"):
             raise ValueError(f"trajectory must be 'query' or 'camera', got {trajectory!r}")
         self.grid, self.image_hw, self.trajectory = grid, tuple(image_hw), trajectory
         self.input_hw = tuple(int(v) for v in input_hw) if min(input_hw) > 0 else None  # None: no resize
-        self.backbone = build_backbone(backbone, pretrained_file=pretrained_file, out_indices=taps)
+        self.backbone = build_backbone(backbone, pretrained=pretrained, out_indices=taps)
         qh = int(query_side)
         qw = max(1, int(round(qh * grid.width / grid.height)))
         self.query_hw = (qh, qw)
@@ -319,3 +323,78 @@ class CrossViewTransformer(nn.Module):
         if tuple(y.shape[-2:]) != out_hw:
             y = F.interpolate(y, size=out_hw, mode="bilinear", align_corners=False)  # [B,3,h,w]
         return y
+
+
+# ----------------------------------------------------------------------------------------------- registration
+#: Valid ``model.cvt.trajectory`` values.
+TRAJECTORY_MODES = ("query", "camera")
+
+
+@dataclass
+class CvtConfig:
+    """``model.cvt.*``: the CVT's own options (defaults: the study / official CVT)."""
+
+    trajectory: str = "query"  # trajectory conditioning: "query" (fuse into the BEV queries) | "camera" (pseudo-camera)
+    dim: int = 128  # embedding width
+    heads: int = 4
+    bev_query: int = 24  # learned BEV query side (cells); the decoder upsamples to the BEV grid
+    # input size: 0 x 0 = the camera images as the loader gives them (study: 256 x 144, no resize); else the CVT
+    # resizes them to this inside its forward (K stays in loader pixels)
+    image_height: int = 0
+    image_width: int = 0
+    # backbone taps (bevbench/models/backbone.py indexing): official CVT 2 = stride 4 / 32 ch and 4 = stride 16 /
+    # 112 ch of EfficientNet-B4 (the fast variant taps 3 = stride 8 instead); one cross-view attention scale each
+    taps: list[int] = field(default_factory=lambda: [2, 4])
+    refine_blocks: int = 2  # ResNet bottlenecks after each scale's attention (official middle: [2, 2])
+    decoder_channels: list[int] = field(default_factory=lambda: [128, 128, 64])  # one x2 upsampling each
+
+
+#: The flat ``model.<key>`` names these options had before the registry (old config files, ``--set`` keys).
+LEGACY_KEYS = {"trajectory": "trajectory", "dim": "dim", "heads": "heads", "bev_query": "bev_query",
+               "cvt_image_height": "image_height", "cvt_image_width": "image_width", "cvt_taps": "taps",
+               "cvt_refine_blocks": "refine_blocks", "decoder_channels": "decoder_channels"}
+
+
+def check_cvt(o: CvtConfig, spec: BuildSpec) -> None:
+    """Inconsistent ``model.cvt.*`` options -> one-line :class:`BevbenchError` naming the key."""
+    if o.trajectory not in TRAJECTORY_MODES:
+        raise unknown_name("model.cvt.trajectory", o.trajectory, TRAJECTORY_MODES)
+    if o.dim <= 0 or o.heads <= 0 or o.dim % o.heads:
+        raise BevbenchError(f"dim {o.dim} must be a positive multiple of heads {o.heads}", field="model.cvt.dim")
+    if o.dim % 4:
+        raise BevbenchError(f"dim {o.dim} must be a multiple of 4 (bottleneck width dim/4)", field="model.cvt.dim")
+    if o.bev_query <= 0:
+        raise BevbenchError(f"must be positive, got {o.bev_query}", field="model.cvt.bev_query")
+    if o.refine_blocks < 0:
+        raise BevbenchError("must be >= 0", field="model.cvt.refine_blocks")
+    if not o.decoder_channels or any(int(v) <= 0 for v in o.decoder_channels):
+        raise BevbenchError(f"needs a non-empty list of positive integers, got {o.decoder_channels!r}",
+                            field="model.cvt.decoder_channels")
+    if not o.taps:
+        raise BevbenchError("needs at least one backbone tap", field="model.cvt.taps")
+    hw = (int(o.image_height), int(o.image_width))
+    if min(hw) < 0 or (min(hw) == 0) != (max(hw) == 0):
+        raise BevbenchError(f"CVT input size must be 0 x 0 (no resize) or both positive, got {hw[0]} x {hw[1]}",
+                            field="model.cvt.image_height")
+
+
+@register_model("cvt", config=CvtConfig, legacy=LEGACY_KEYS, check=check_cvt,
+                summary="Cross-View Transformer: learned camera-aware attention from BEV queries to image features")
+def build_cvt(spec: BuildSpec) -> CrossViewTransformer:
+    """The CVT of ``spec`` (its ``options`` are a :class:`CvtConfig`); it runs on any number of cameras."""
+    o = spec.options
+    return CrossViewTransformer(
+        spec.grid,
+        spec.image_hw,
+        input_hw=(int(o.image_height), int(o.image_width)),
+        backbone=spec.backbone,
+        pretrained=spec.pretrained,
+        taps=tuple(int(t) for t in o.taps),
+        dim=int(o.dim),
+        heads=int(o.heads),
+        query_side=int(o.bev_query),
+        refine_blocks=int(o.refine_blocks),
+        decoder_channels=tuple(int(c) for c in o.decoder_channels),
+        trajectory=o.trajectory,
+        out_channels=spec.out_channels,
+    )

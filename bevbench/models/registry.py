@@ -11,10 +11,10 @@ A model file (``bevbench/models/cvt.py``, ``unet.py``, ``lift.py``, or a test's 
     def build_lift(spec: BuildSpec) -> nn.Module:
         return LiftNet(spec.grid, spec.image_hw, ..., **dataclasses.asdict(spec.options))
 
-and ``bevbench/models/__init__.py`` imports the file (the one registration line). The registry itself imports
-nothing heavy (no torch), so the config layer can ask it for the sections' dataclasses; the model files are
-imported by :func:`load_builtin` (i.e. ``import bevbench.models``) when a :class:`~bevbench.config.Config` is
-first instantiated.
+and :func:`bevbench.models.register_builtin_models` imports the file (the one registration line). The registry
+itself imports nothing heavy (no torch), so the config layer can ask it for the sections' dataclasses; the
+model files are imported by :func:`load_builtin` when the registry is first asked for its models (when a
+:class:`~bevbench.config.Config` is first instantiated).
 
 Every consumer (``train --model``, the sweep grid, evaluate, the report, robustness, the findings and
 ``benchmarks/models.py``) takes the names from :func:`names` / :func:`get`; nothing outside the model files and
@@ -95,11 +95,13 @@ def unregister_model(name: str) -> None:
 
 
 def load_builtin() -> None:
-    """Import the built-in model files (``bevbench.models``), which register themselves; idempotent."""
+    """Import the built-in model files (:func:`bevbench.models.register_builtin_models`), which register
+    themselves; idempotent."""
     global _LOADED
     if not _LOADED:
-        import bevbench.models  # noqa: F401  (registers cvt, unet, lift, ...)
+        from bevbench.models import register_builtin_models
 
+        register_builtin_models()
         _LOADED = True
 
 

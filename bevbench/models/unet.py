@@ -10,6 +10,8 @@ camera order (and N) is fixed at construction.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -17,6 +19,7 @@ from torch import nn
 from bevbench.errors import BevbenchError
 from bevbench.geometry import BevGrid
 from bevbench.models.backbone import build_backbone
+from bevbench.models.registry import BuildSpec, register_model
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -65,7 +68,7 @@ class UNet(nn.Module):
         *,
         input_hw: tuple[int, int] = (192, 192),
         backbone: str = "efficientnet_b4",
-        pretrained_file: str = "",
+        pretrained: str = "none",
         taps: tuple[int, ...] = (1, 2, 3, 5, 7),
         decoder_channels: tuple[int, ...] = (256, 128, 64, 32, 16),
         out_channels: int = 3,
@@ -75,7 +78,7 @@ class UNet(nn.Module):
             raise BevbenchError(f"needs one decoder block per encoder tap ({len(taps)}), got {len(decoder_channels)}",
                                 field="model.unet_decoder_channels")
         self.grid, self.n_cameras, self.input_hw = grid, int(n_cameras), tuple(input_hw)
-        self.encoder = build_backbone(backbone, pretrained_file=pretrained_file, in_chans=3 * self.n_cameras + 1,
+        self.encoder = build_backbone(backbone, pretrained=pretrained, in_chans=3 * self.n_cameras + 1,
                                       out_indices=taps)
         enc = self.encoder.channels[::-1]  # deepest first
         skips = enc[1:] + [0]  # the last block has no skip (full input resolution)
@@ -106,3 +109,47 @@ class UNet(nn.Module):
         y = self.head(y)  # [B,3,Hu,Wu]
         return F.interpolate(y, size=(self.grid.height, self.grid.width), mode="bilinear",
                              align_corners=False)  # [B,3,h,w]
+
+
+# ----------------------------------------------------------------------------------------------- registration
+@dataclass
+class UNetConfig:
+    """``model.unet.*``: the UNet's own options (defaults: the study's baseline)."""
+
+    input_height: int = 192  # common size every camera image and the trajectory are resized to
+    input_width: int = 192
+    taps: list[int] = field(default_factory=lambda: [1, 2, 3, 5, 7])  # encoder outputs: strides 2, 4, 8, 16, 32
+    decoder_channels: list[int] = field(default_factory=lambda: [256, 128, 64, 32, 16])  # deepest first
+
+
+#: The flat ``model.<key>`` names these options had before the registry (old config files, ``--set`` keys).
+LEGACY_KEYS = {"unet_input_height": "input_height", "unet_input_width": "input_width", "unet_taps": "taps",
+               "unet_decoder_channels": "decoder_channels"}
+
+
+def check_unet(o: UNetConfig, spec: BuildSpec) -> None:
+    """Inconsistent ``model.unet.*`` options -> one-line :class:`BevbenchError` naming the key."""
+    if not o.decoder_channels or any(int(v) <= 0 for v in o.decoder_channels):
+        raise BevbenchError(f"needs a non-empty list of positive integers, got {o.decoder_channels!r}",
+                            field="model.unet.decoder_channels")
+    if o.input_height <= 0 or o.input_width <= 0:
+        raise BevbenchError("UNet input size must be positive", field="model.unet.input_height")
+    if not o.taps:
+        raise BevbenchError("needs at least one backbone tap", field="model.unet.taps")
+
+
+@register_model("unet", config=UNetConfig, legacy=LEGACY_KEYS, check=check_unet,
+                summary="UNet baseline: the cameras and the route raster stacked as image channels, no geometry")
+def build_unet(spec: BuildSpec) -> UNet:
+    """The UNet of ``spec`` (its ``options`` are a :class:`UNetConfig`), for exactly ``spec.n_cameras`` cameras."""
+    o = spec.options
+    return UNet(
+        spec.grid,
+        spec.n_cameras,
+        input_hw=(int(o.input_height), int(o.input_width)),
+        backbone=spec.backbone,
+        pretrained=spec.pretrained,
+        taps=tuple(int(t) for t in o.taps),
+        decoder_channels=tuple(int(c) for c in o.decoder_channels),
+        out_channels=spec.out_channels,
+    )

@@ -38,11 +38,13 @@ class Child:
         return f"{self.entry.name}/seed={self.seed}"
 
 
-def entry_name(overrides: dict[str, Any]) -> str:
-    """Default run name of an entry: ``{model}-{loss}-{n}cam`` (DESIGN.md), e.g. ``cvt-l1-4cam``."""
-    names = overrides.get("loader.camera_names")
-    n = len(names) if names else overrides.get("loader.cameras", 4)
-    return f"{overrides.get('model.name', 'cvt')}-{overrides.get('train.loss', 'focal')}-{n}cam"
+def entry_name(overrides: dict[str, Any], cfg: Config | None = None) -> str:
+    """Default run name of an entry: ``{model}-{loss}-{n}cam`` (DESIGN.md), e.g. ``cvt-l1-4cam``; what the entry
+    does not set comes from ``cfg`` (the sweep's config; else the defaults)."""
+    base = cfg if cfg is not None else Config()
+    names = overrides.get("loader.camera_names") or base.loader.camera_names
+    n = len(names) if names else overrides.get("loader.cameras", base.loader.cameras)
+    return f"{overrides.get('model.name', base.model.name)}-{overrides.get('train.loss', base.train.loss)}-{n}cam"
 
 
 def expand_grid(cfg: Config) -> list[GridEntry]:
@@ -76,7 +78,7 @@ def expand_grid(cfg: Config) -> list[GridEntry]:
                 f"cameras={child_cfg.loader.cameras!r}; valid: {sorted(CAMERA_LAYOUTS)} (or set loader.camera_names)",
                 field=f"{where}.cameras",
             )
-        name = name or entry_name(overrides)
+        name = name or entry_name(overrides, cfg)
         if not name or "/" in name:
             raise BevbenchError(f"bad run name {name!r} (non-empty, no '/')", field=f"{where}.name")
         if any(e.name == name for e in entries):
