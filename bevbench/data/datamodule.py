@@ -22,7 +22,7 @@ from torch.utils.data import ConcatDataset, DataLoader, WeightedRandomSampler
 from bevbench.config import CAMERA_LAYOUTS, Config, LoaderConfig, parse_route_list
 from bevbench.data import format as fmt
 from bevbench.data.augment import build_augment, derive_seed, seed_transforms, seed_worker
-from bevbench.data.dataset import RouteDataset, collate_batch, finalize_batch
+from bevbench.data.dataset import IMAGENET, Normalisation, RouteDataset, collate_batch, finalize_batch, image_normalisation
 from bevbench.errors import BevbenchError
 
 log = logging.getLogger(__name__)
@@ -78,13 +78,18 @@ class BevDataLoader(DataLoader):
     """A ``DataLoader`` whose iterator applies :func:`finalize_batch` to each batch in the consuming process.
 
     Workers collate uint8 tensors (``RouteDataset(raw=True)``); the conversion to normalised float happens
-    once per batch here. Everything else (``len``, samplers, persistent workers, Lightning's re-instantiation
-    for distributed samplers) is the plain DataLoader's.
+    once per batch here, with ``normalisation`` = (mean, std) of the model's images. Everything else (``len``,
+    samplers, persistent workers, Lightning's re-instantiation for distributed samplers, which passes
+    ``normalisation`` on from the attribute of that name) is the plain DataLoader's.
     """
+
+    def __init__(self, *args, normalisation: Normalisation = IMAGENET, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.normalisation = normalisation
 
     def __iter__(self):
         for batch in super().__iter__():
-            yield finalize_batch(batch)
+            yield finalize_batch(batch, self.normalisation)
 
 
 def _spec_seed(seed: int, spec: str) -> int:
@@ -115,6 +120,8 @@ class BevDataModule(L.LightningDataModule):
         if lc.resample not in RESAMPLE_MODES:
             raise BevbenchError(f"unknown mode {lc.resample!r}; valid: {', '.join(RESAMPLE_MODES)}", field="loader.resample")
         self.batch_size = int(lc.batch_size)
+        #: (mean, std) of the camera images: the model's, which follows its backbone weights (``model.image_mean``)
+        self.normalisation = image_normalisation(cfg.model)
         self._manifest: dict[str, Any] | None = None
         self._datasets: dict[tuple[str, bool], SplitDataset] = {}
         self._augment = None
@@ -227,6 +234,7 @@ class BevDataModule(L.LightningDataModule):
             prefetch_factor=4 if workers > 0 else None,
             pin_memory=torch.cuda.is_available(),
             drop_last=train and len(ds) > self.batch_size,
+            normalisation=self.normalisation,
         )
 
     def train_dataloader(self) -> DataLoader:

@@ -2,7 +2,7 @@
 
 A sample is the dict of DESIGN.md for one frame::
 
-    images      float32 [N,3,H,W]  ImageNet-normalised RGB, cameras in the order asked for
+    images      float32 [N,3,H,W]  normalised RGB (the model's (mean, std), default ImageNet), cameras in the order asked for
     intrinsics  float32 [N,3,3]    K of each camera at the loaded size (H, W) (rescaled from the stored size)
     extrinsics  float32 [N,4,4]    E camera-to-ego (CARLA Transform.get_matrix)
     trajectory  float32 [1,h,w]    sparse route raster {0,1}
@@ -34,15 +34,31 @@ import cv2
 import numpy as np
 import torch
 
+from bevbench.config.model import IMAGENET_MEAN, IMAGENET_STD
 from bevbench.data import format as fmt
 from bevbench.errors import BevbenchError
 from bevbench.geometry import scale_intrinsics
 
 log = logging.getLogger(__name__)
 
-#: ImageNet statistics (RGB, on [0,1] values) used to normalise camera images for the timm backbone.
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+#: A normalisation of the camera images: (mean, std), RGB on [0, 1] values. The model's own is
+#: :func:`image_normalisation` of its config (it follows the backbone's weights); IMAGENET is the default here
+#: and what every run made before ``model.pretrained`` used.
+Normalisation = tuple[tuple[float, ...], tuple[float, ...]]
+IMAGENET: Normalisation = (tuple(IMAGENET_MEAN), tuple(IMAGENET_STD))
+
+
+def image_normalisation(model_cfg: Any) -> Normalisation:
+    """The (mean, std) the camera images of ``model_cfg`` (a ``ModelConfig``) are normalised with: its
+    ``image_mean`` / ``image_std`` when set (a run fills them in when it starts), else those of its backbone's
+    weights (timm's pretrained config: :func:`bevbench.models.pretrained.normalisation`)."""
+    mean, std = list(getattr(model_cfg, "image_mean", []) or []), list(getattr(model_cfg, "image_std", []) or [])
+    if len(mean) == 3 and len(std) == 3:
+        return tuple(float(v) for v in mean), tuple(float(v) for v in std)
+    from bevbench.models.pretrained import normalisation
+
+    m, s = normalisation(model_cfg.backbone, getattr(model_cfg, "pretrained", "none"))
+    return tuple(float(v) for v in m), tuple(float(v) for v in s)
 
 
 class BadFileError(BevbenchError):
@@ -84,10 +100,11 @@ def _decode(path: Path, flags: int, sums: dict[str, tuple[int, str]] | None = No
     return img
 
 
-def denormalize_images(images: torch.Tensor) -> torch.Tensor:
-    """Inverse of the normalisation of :func:`finalize_batch`: float [...,3,H,W] -> RGB float in 0..255 [...,3,H,W]."""
-    mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(3, 1, 1) * 255.0
-    std = torch.tensor(IMAGENET_STD, device=images.device).view(3, 1, 1) * 255.0
+def denormalize_images(images: torch.Tensor, norm: Normalisation = IMAGENET) -> torch.Tensor:
+    """Inverse of the normalisation ``norm`` = (mean, std) of :func:`finalize_batch`: float [...,3,H,W] -> RGB float
+    in 0..255 [...,3,H,W]."""
+    mean = torch.tensor(norm[0], device=images.device).view(3, 1, 1) * 255.0  # [3,1,1]
+    std = torch.tensor(norm[1], device=images.device).view(3, 1, 1) * 255.0  # [3,1,1]
     return images * std + mean
 
 
@@ -120,6 +137,7 @@ class RouteDataset(torch.utils.data.Dataset):
         manifest: the already-read ``dataset.json`` (read from ``root`` when ``None``).
         channels: BEV target channels in order (``bev.channels``; default road, lane, route); each must be in the
             manifest's ``bev_channels`` (one-line error naming dataset.json otherwise).
+        normalisation: (mean, std) of the float images (not ``raw``): the model's (:func:`image_normalisation`).
         raw: return images, bev and trajectory as uint8 (images [N,H,W,3] RGB as decoded, rasters {0,1}) and leave
             :func:`finalize_batch` to the consumer: what the DataModule's workers do, so that 4x fewer bytes
             cross process boundaries; the DataModule's loaders finalise once per batch.
@@ -139,6 +157,7 @@ class RouteDataset(torch.utils.data.Dataset):
         raw: bool = False,
         verify: bool = False,
         channels=None,
+        normalisation: Normalisation = IMAGENET,
     ):
         self.root = Path(root)
         self.town = str(town)
@@ -149,6 +168,7 @@ class RouteDataset(torch.utils.data.Dataset):
         self.skip_bad = bool(skip_bad)
         self.raw = bool(raw)
         self.verify = bool(verify)
+        self.normalisation = normalisation
         self.rdir = fmt.route_dir(self.root, self.town, self.route_id)
         if not self.cameras:
             raise BevbenchError("no cameras selected", field="loader.camera_names")
@@ -322,7 +342,7 @@ class RouteDataset(torch.utils.data.Dataset):
             "frame": int(self.frames[i]),
             "segment": self.segments[i],
         }
-        return sample if self.raw else finalize_batch(sample)
+        return sample if self.raw else finalize_batch(sample, self.normalisation)
 
     def __repr__(self) -> str:
         return f"RouteDataset({self.town}/route_{self.route_id:02d}, {len(self)} frames, cameras={self.cameras}, size={self.image_size})"
@@ -361,21 +381,21 @@ def collate_batch(samples: list[dict[str, Any]]) -> dict[str, Any]:
     return batch
 
 
-def _blob_params(height: int, width: int) -> "cv2.dnn.Image2BlobParams":
+def _blob_params(height: int, width: int, norm: Normalisation) -> "cv2.dnn.Image2BlobParams":
     p = cv2.dnn.Image2BlobParams()
-    p.scalefactor = tuple(1.0 / (255.0 * v) for v in IMAGENET_STD)
-    p.mean = tuple(255.0 * v for v in IMAGENET_MEAN)
+    p.scalefactor = tuple(1.0 / (255.0 * v) for v in norm[1])
+    p.mean = tuple(255.0 * v for v in norm[0])
     p.size = (int(width), int(height))  # the images' own size: no resize
     p.ddepth = cv2.CV_32F
     p.swapRB = False  # already RGB
     return p
 
 
-def finalize_batch(batch: dict[str, Any]) -> dict[str, Any]:
+def finalize_batch(batch: dict[str, Any], norm: Normalisation = IMAGENET) -> dict[str, Any]:
     """Raw uint8 -> model input, in place; idempotent (float tensors are left alone).
 
-    images uint8 [...,N,H,W,3] (as decoded, one sample or a batch) -> ImageNet-normalised float32
-    [...,N,3,H,W] (contiguous); bev / trajectory uint8 {0,1} -> float32. On the CPU this runs single-threaded
+    images uint8 [...,N,H,W,3] (as decoded, one sample or a batch) -> float32 [...,N,3,H,W] (contiguous) normalised
+    with ``norm`` = (mean, std) (RGB on [0, 1]: ``(x / 255 - mean) / std``); bev / trajectory uint8 {0,1} -> float32. On the CPU this runs single-threaded
     (OpenCV's ``blobFromImages``, NumPy) so that it never spins up torch's thread pool in the process that
     feeds the model, where idle OpenMP threads would take CPU from the DataLoader workers.
     """
@@ -384,11 +404,11 @@ def finalize_batch(batch: dict[str, Any]) -> dict[str, Any]:
         *lead, H, W, C = images.shape
         if images.device.type == "cpu":
             flat = images.numpy().reshape(-1, H, W, C)  # [B*N,H,W,3]
-            blob = cv2.dnn.blobFromImagesWithParams(list(flat), _blob_params(H, W))  # [B*N,3,H,W] float32
+            blob = cv2.dnn.blobFromImagesWithParams(list(flat), _blob_params(H, W, norm))  # [B*N,3,H,W] float32
             batch["images"] = torch.from_numpy(blob).view(*lead, C, H, W)  # [...,N,3,H,W]
         else:
-            mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(3, 1, 1) * 255.0  # [3,1,1]
-            inv_std = 1.0 / (torch.tensor(IMAGENET_STD, device=images.device).view(3, 1, 1) * 255.0)  # [3,1,1]
+            mean = torch.tensor(norm[0], device=images.device).view(3, 1, 1) * 255.0  # [3,1,1]
+            inv_std = 1.0 / (torch.tensor(norm[1], device=images.device).view(3, 1, 1) * 255.0)  # [3,1,1]
             batch["images"] = images.movedim(-1, -3).float().sub_(mean).mul_(inv_std).contiguous()  # [...,N,3,H,W]
     for k in ("bev", "trajectory"):
         t = batch[k]

@@ -52,10 +52,11 @@ def bev_to_rgb(bev: np.ndarray | torch.Tensor, channels=None) -> np.ndarray:
     return rgb
 
 
-def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: int, title: str = "", channels=None):
+def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: int, title: str = "", channels=None,
+                      normalisation=None):
     """Matplotlib figure, one row per frame: camera image, input trajectory, ground truth, prediction.
 
-    ``batch`` holds ImageNet-normalised ``images [B,N,3,H,W]``, ``trajectory [B,1,h,w]``, ``bev [B,C,h,w]``;
+    ``batch`` holds ``images [B,N,3,H,W]`` normalised with ``normalisation`` (mean, std; default ImageNet), ``trajectory [B,1,h,w]``, ``bev [B,C,h,w]``;
     ``probs [B,C,h,w]`` are the predicted probabilities of ``channels`` (default road, lane, route). Each
     prediction panel's title gives its per-frame IoU.
     """
@@ -65,13 +66,13 @@ def prediction_figure(batch: dict[str, Any], probs: torch.Tensor, camera_index: 
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    from bevbench.data.dataset import denormalize_images
+    from bevbench.data.dataset import IMAGENET, denormalize_images
     from bevbench.training.metrics import per_frame_iou
 
     n = probs.shape[0]
     names = _channels(probs.shape[1], channels)
     ious = per_frame_iou(probs, batch["bev"]).numpy()  # [B,C]
-    cams = denormalize_images(batch["images"][:, camera_index].float().cpu()).clamp(0, 255) / 255.0  # [B,3,H,W]
+    cams = denormalize_images(batch["images"][:, camera_index].float().cpu(), normalisation or IMAGENET).clamp(0, 255) / 255.0  # [B,3,H,W]
     fig, axes = plt.subplots(n, 4, figsize=(13, 3.2 * n), squeeze=False, gridspec_kw={"width_ratios": [1.8, 1, 1, 1]})
     for i in range(n):
         meta = f"{batch['town'][i]} r{int(batch['route'][i]):02d} f{int(batch['frame'][i])} ({batch['segment'][i]})"
@@ -106,6 +107,7 @@ class PredictionFigures(L.Callback):
         self.n_frames = int(n_frames)
         self.camera_index = int(camera_index)
         self._batch: dict[str, Any] | None = None
+        self._norm = None  # (mean, std) of the validation loader's images
 
     def _fixed_batch(self, trainer: "L.Trainer") -> dict[str, Any] | None:
         if self._batch is None:
@@ -118,7 +120,9 @@ class PredictionFigures(L.Callback):
             idx = np.unique(np.linspace(0, len(ds) - 1, min(self.n_frames, len(ds))).round().astype(int))
             from bevbench.data.dataset import finalize_batch
 
-            self._batch = finalize_batch(loader.collate_fn([ds[int(i)] for i in idx]))  # uint8 -> normalised float
+            self._norm = norm = getattr(loader, "normalisation", None)
+            raw = loader.collate_fn([ds[int(i)] for i in idx])
+            self._batch = finalize_batch(raw, norm) if norm else finalize_batch(raw)  # uint8 -> normalised float
         return self._batch
 
     def on_validation_epoch_end(self, trainer: "L.Trainer", pl_module: "L.LightningModule") -> None:
@@ -135,7 +139,8 @@ class PredictionFigures(L.Callback):
             probs = torch.sigmoid(pl_module(dev).float()).cpu()  # [B,C,h,w]
         epoch = trainer.current_epoch
         fig = prediction_figure(batch, probs, self.camera_index, title=f"epoch {epoch}  step {trainer.global_step}",
-                                channels=getattr(pl_module, "channels", None))
+                                channels=getattr(pl_module, "channels", None),
+                                normalisation=self._norm)
         try:
             logger.experiment.log_figure(logger.run_id, fig, f"predictions/epoch_{epoch:03d}.png")
         finally:

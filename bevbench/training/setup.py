@@ -25,15 +25,43 @@ def default_run_name(cfg: Config) -> str:
 
 def validate_names(cfg: Config) -> None:
     """Model, loss and camera layout must be known names (one-line :class:`BevbenchError` listing valid ones)."""
-    from bevbench.models import MODELS
+    from bevbench.models import registry
     from bevbench.training.losses import LOSSES
 
-    if cfg.model.name not in MODELS:
-        raise unknown_name("model", cfg.model.name, MODELS)
+    registry.require_name(cfg.model.name, "model")
     if cfg.train.loss not in LOSSES:
         raise unknown_name("loss", cfg.train.loss, LOSSES)
     if not cfg.loader.camera_names and cfg.loader.cameras not in CAMERA_LAYOUTS:
         raise unknown_name("cameras", str(cfg.loader.cameras), [str(k) for k in CAMERA_LAYOUTS])
+
+
+def with_normalisation(cfg: Config) -> Config:
+    """``cfg`` with ``model.image_mean`` / ``model.image_std`` filled in from its backbone's weights when empty (a
+    copy; ``cfg`` itself when they are set): what a run logs, and what its loader, its blind image and its
+    robustness corruptions read."""
+    import copy
+
+    from bevbench.data.dataset import image_normalisation
+
+    if len(cfg.model.image_mean) == 3 and len(cfg.model.image_std) == 3:
+        return cfg
+    out = copy.deepcopy(cfg)
+    mean, std = image_normalisation(out.model)
+    out.model.image_mean, out.model.image_std = [float(v) for v in mean], [float(v) for v in std]
+    return out
+
+
+def weights_record(net) -> dict[str, str]:
+    """The params of a network's backbone weights: ``weights.backbone``, ``weights.source`` (``none``,
+    ``imagenet:<package>==<version>``, ``imagenet:timm-hub:<id>``, ``file:<path>``), ``weights.sha256``; empty for a
+    network without the shared backbone (a test's tiny model)."""
+    from bevbench.training.module import backbones
+
+    found = [b.weights for b in backbones(net) if getattr(b, "weights", None) is not None]
+    if not found:
+        return {}
+    w = found[0]
+    return {"weights.backbone": str(w.backbone), "weights.source": str(w.source), "weights.sha256": str(w.sha256 or "")}
 
 
 def run_tags(cfg: Config, extra: dict[str, Any] | None = None) -> dict[str, str]:
