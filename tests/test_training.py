@@ -106,10 +106,12 @@ def test_train_writes_run_folder_and_checkpoints(trained):
     assert res["run_name"] == "cvt-focal-4cam" and run_dir.name == "cvt-focal-4cam"
     state = json.loads((run_dir / "run.json").read_text())
     assert state["run_id"] == res["run_id"]
-    assert json.loads((run_dir / "config.json").read_text()) == cfg.to_dict()
+    logged = run_mod.with_normalisation(cfg)  # the run fills in its images' normalisation (the weights')
+    assert cfg.model.image_mean == [] and logged.model.image_mean == [0.485, 0.456, 0.406]  # B4: ImageNet's
+    assert json.loads((run_dir / "config.json").read_text()) == logged.to_dict()
     for key in ("best_checkpoint", "last_checkpoint"):
         ckpt = torch.load(res[key], map_location="cpu", weights_only=True)  # must not need pickled objects
-        assert ckpt["hyper_parameters"]["config"] == cfg.to_dict()
+        assert ckpt["hyper_parameters"]["config"] == logged.to_dict()
         assert any(k.startswith("net.") for k in ckpt["state_dict"])
     assert res["steps"] == 2 * 3  # 2 epochs x 12 frames / batch 4
     for key in ("val/loss", "val/iou_road", "val/iou_lane", "val/iou_route", "train/loss", "train/iou_road"):
@@ -138,7 +140,7 @@ def test_mlflow_run_has_config_tags_metrics_artifacts(trained):
     assert {a.path for a in client.list_artifacts(res["run_id"], "checkpoints")} == {"checkpoints/best.ckpt", "checkpoints/last.ckpt"}
     figs = sorted(a.path for a in client.list_artifacts(res["run_id"], "predictions"))
     assert figs == ["predictions/epoch_000.png", "predictions/epoch_001.png"]
-    assert tracking.load_run_config(client, res["run_id"]).to_dict() == cfg.to_dict()
+    assert tracking.load_run_config(client, res["run_id"]).to_dict() == run_mod.with_normalisation(cfg).to_dict()
 
 
 def test_evaluate_writes_per_frame_parquet_and_summary(trained, data_dir):
@@ -146,7 +148,8 @@ def test_evaluate_writes_per_frame_parquet_and_summary(trained, data_dir):
     out = run_mod.evaluate(res["run_id"], data_dir, "Town02", tracking_uri=res["tracking_uri"])
     assert out["routes"] == "Town02:00,01" and out["frames"] == 2 * FRAMES
     df = pd.read_parquet(out["parquet"])
-    assert tuple(df.columns) == FRAME_COLUMNS and len(df) == 2 * FRAMES
+    blind_cols = tuple(f"blind_iou_{c}" for c in ("road", "lane", "route"))
+    assert tuple(df.columns) == FRAME_COLUMNS + blind_cols and len(df) == 2 * FRAMES  # the blind pass's per frame
     assert set(df["town"]) == {"Town02"} and sorted(set(df["route"])) == [0, 1]
     assert set(df["segment"]) == {"straight", "turn", "junction"}
     for name in ("road", "lane", "route"):
@@ -157,7 +160,13 @@ def test_evaluate_writes_per_frame_parquet_and_summary(trained, data_dir):
     assert run.data.metrics["test/iou_road"] == pytest.approx(out["metrics"]["test/iou_road"])
     assert "test/loss" in run.data.metrics
     arts = {a.path for a in client.list_artifacts(res["run_id"], "eval/test")}
-    assert arts == {"eval/test/per_frame.parquet", "eval/test/summary.json", "eval/test/iou_vs_threshold.csv"}
+    assert arts == {"eval/test/per_frame.parquet", "eval/test/summary.json", "eval/test/iou_vs_threshold.csv",
+                    "eval/test/iou_vs_threshold_blind.csv"}
+    for name in ("road", "lane", "route"):  # the blind baseline beside every IoU, and the gain over it
+        for sfx in ("", "_valthr"):
+            m = run.data.metrics
+            assert 0.0 <= m[f"test/blind/iou_{name}{sfx}"] <= 1.0
+            assert m[f"test/vision_gain/iou_{name}{sfx}"] == pytest.approx(m[f"test/iou_{name}{sfx}"] - m[f"test/blind/iou_{name}{sfx}"], abs=1e-6)
     # validation-selected thresholds: params, metrics at them, the IoU-vs-threshold table
     params = run.data.params
     grid = cfg.train.threshold_grid
@@ -342,7 +351,7 @@ def test_dataset_digest_tells_data_apart(data_dir, tmp_path):
 def test_resume_without_run_and_bad_names(data_dir, workdir):
     with pytest.raises(BevbenchError, match="nothing to resume"):
         run_mod.train(_cfg(workdir, **{"train.loss": "l1"}), data_dir, run_name="never-trained", resume=True)
-    with pytest.raises(BevbenchError, match="unknown model 'vit'; valid: cvt, unet"):
+    with pytest.raises(BevbenchError, match=r"unknown model 'vit'; valid: cvt, (.*, )?unet"):
         run_mod.train(_cfg(workdir, **{"model.name": "vit"}), data_dir)
     with pytest.raises(BevbenchError, match="unknown loss 'dice'; valid: focal, l1"):
         run_mod.train(_cfg(workdir, **{"train.loss": "dice"}), data_dir)

@@ -23,6 +23,8 @@ from bevbench.training.setup import BEST, seed
 PER_FRAME_FILE, SUMMARY_FILE = "per_frame.parquet", "summary.json"
 #: Per split: dataset-level IoU at each ``train.threshold_grid`` value (columns threshold, road, lane, route).
 CURVE_FILE = "iou_vs_threshold.csv"
+#: The same for the blind pass (every camera image the normalisation's mean image, the route raster kept).
+BLIND_CURVE_FILE = "iou_vs_threshold_blind.csv"
 #: Once per run, ``eval/threshold_selection.json``: the thresholds selected on the validation routes, and why.
 SELECTION_FILE = "threshold_selection.json"
 #: Params of the validation-selected thresholds of the study's channels, in order (:func:`threshold_params`).
@@ -61,7 +63,14 @@ def evaluate(
     ``checkpoints/`` artifact; ``torch.load(weights_only=True)``), runs the test loop, and writes to the run:
     metrics ``{split}/iou_road|iou_lane|iou_route|loss`` (and ``iou_vehicle`` / ``iou_pedestrian`` when the run's
     ``bev.channels`` has them; dataset level at ``train.threshold``), the per-frame IoU
-    table ``eval/<split>/per_frame.parquet`` (FRAME_COLUMNS; NaN = empty-vs-empty) and ``eval/<split>/summary.json``.
+    table ``eval/<split>/per_frame.parquet`` (FRAME_COLUMNS, then ``blind_iou_<channel>``; NaN = empty-vs-empty)
+    and ``eval/<split>/summary.json``.
+
+    The blind baseline: the same pass also runs every batch with every camera image replaced by the mean image of
+    the model's normalisation (zeros after normalising), the route raster kept, at the same thresholds:
+    ``{split}/blind/iou_<channel>`` and ``{split}/vision_gain/iou_<channel>`` (IoU minus blind IoU), their
+    ``_valthr`` variants, and ``eval/<split>/iou_vs_threshold_blind.csv``. A model whose vision gain is near 0 draws
+    its BEV from the route raster, not from its cameras.
 
     Validation-selected thresholds: the dataset-level IoU at every ``train.threshold_grid`` value is written as
     ``eval/<split>/iou_vs_threshold.csv`` (``threshold,road,lane,route`` and one column per further channel of
@@ -109,14 +118,18 @@ def evaluate(
         available.setdefault(town, []).append(rid)
     is_val = set(parse_route_list(spec, available)) == set(parse_route_list(cfg.loader.val, available, field="loader.val"))
     if thresholds is None and not is_val:  # select on the validation routes first, whatever split comes first
-        _test_pass(module, cfg, data_dir, cfg.loader.val, "val", run_dir, field="loader.val (threshold selection)")
+        _test_pass(module, cfg, data_dir, cfg.loader.val, "val", run_dir, field="loader.val (threshold selection)", blind=False)
         thresholds = _select_and_log(mlflow_client, run_id, cfg, module.threshold_curve, run_dir)
-    metrics = _test_pass(module, cfg, data_dir, spec, split, run_dir)
+    metrics = _test_pass(module, cfg, data_dir, spec, split, run_dir, blind=True)
     curve = module.threshold_curve.numpy()  # [T,C] dataset-level IoU at each grid threshold
+    blind_curve = module.blind_threshold_curve.numpy()  # [T,C] the same with every camera image the mean image
     if thresholds is None:  # this split is the validation routes: select on this very pass
         thresholds = _select_and_log(mlflow_client, run_id, cfg, curve, run_dir)
     for c, (name, thr) in enumerate(zip(channels, thresholds)):
-        metrics[f"{split}/iou_{name}_valthr"] = float(curve[_grid_index(grid, thr), c])
+        i = _grid_index(grid, thr)
+        metrics[f"{split}/iou_{name}_valthr"] = float(curve[i, c])
+        metrics[f"{split}/blind/iou_{name}_valthr"] = float(blind_curve[i, c])
+        metrics[f"{split}/vision_gain/iou_{name}_valthr"] = float(curve[i, c] - blind_curve[i, c])
     df = module.frame_table.frame()
     from bevbench.training.metrics import summarise_frames
 
@@ -134,12 +147,14 @@ def evaluate(
     fmt.atomic_write_json(summary_path, summary)
     curve_csv = out_dir / CURVE_FILE
     fmt.atomic_write_text(curve_csv, curve_frame(curve, grid, channels).to_csv(index=False))
+    blind_csv = out_dir / BLIND_CURVE_FILE
+    fmt.atomic_write_text(blind_csv, curve_frame(blind_curve, grid, channels).to_csv(index=False))
 
     from mlflow.entities import Metric
 
     now = int(time.time() * 1000)
     mlflow_client.log_batch(run_id, metrics=[Metric(k, v, now, 0) for k, v in metrics.items()])
-    for path in (parquet, summary_path, curve_csv):
+    for path in (parquet, summary_path, curve_csv, blind_csv):
         mlflow_client.log_artifact(run_id, str(path), f"eval/{split}")
     mlflow_client.set_tag(run_id, f"eval.{split}.routes", spec)
     return {
@@ -156,14 +171,17 @@ def evaluate(
     }
 
 
-def _test_pass(module, cfg: Config, data_dir: Path, spec: str, split: str, run_dir: Path, field: str = "routes") -> dict[str, float]:
+def _test_pass(module, cfg: Config, data_dir: Path, spec: str, split: str, run_dir: Path, field: str = "routes",
+               blind: bool = True) -> dict[str, float]:
     """One test loop of ``module`` over the routes ``spec`` with metric prefix ``split``: the ``{split}/...``
-    metrics; ``module.frame_table`` and ``module.threshold_curve`` hold the per-frame rows and the IoU curve."""
+    metrics; ``module.frame_table`` and ``module.threshold_curve`` hold the per-frame rows and the IoU curve;
+    with ``blind`` the blind pass runs beside it (``{split}/blind/...``, ``module.blind_threshold_curve``)."""
     import lightning as L
 
     from bevbench.data.datamodule import BevDataModule
 
     module.eval_split = split
+    module.blind_eval = bool(blind)
     seed(cfg)
     loader = BevDataModule(cfg, data_dir).dataloader_for(spec, train=False, field=field)
     t = cfg.train

@@ -33,10 +33,11 @@ from bevbench.training.distributed import (  # noqa: F401  (RUN_FILE_*: re-expor
     RUN_FILE_SLACK_S, RUN_FILE_WAIT_S, attach_run_file, end_process_group, global_rank,
 )
 from bevbench.training.evaluation import (  # noqa: F401  (re-exported: defined here before the split)
-    CURVE_FILE, PER_FRAME_FILE, SELECTION_FILE, SUMMARY_FILE, THRESHOLD_PARAMS, evaluate, routes_for, threshold_params,
+    BLIND_CURVE_FILE, CURVE_FILE, PER_FRAME_FILE, SELECTION_FILE, SUMMARY_FILE, THRESHOLD_PARAMS, evaluate, routes_for, threshold_params,
 )
 from bevbench.training.setup import (  # noqa: F401  (re-exported: defined here before the split)
     BEST, LAST, PRECISIONS, RUN_FILE, _devices, default_run_name, run_tags, seed, validate_names, validate_precision,
+    weights_record, with_normalisation,
 )
 
 log = logging.getLogger(__name__)
@@ -92,6 +93,7 @@ def train(
     from bevbench.training.module import BevModule
 
     validate_names(cfg)
+    cfg = with_normalisation(cfg)  # the image normalisation follows the backbone's weights; logged with the config
     precision = validate_precision(cfg)
     data_dir = Path(data_dir)
     if not (data_dir / fmt.MANIFEST).is_file():
@@ -142,6 +144,14 @@ def train(
         fmt.atomic_write_json(run_file, {"run_id": run_id, "run_name": run_name, "tracking_uri": tracking_uri, "experiment": t.experiment})
         tracking.log_config(mlflow_client, run_id, cfg)
         mlflow_client.set_tag(run_id, "run_dir", str(run_dir))
+        weights = weights_record(module.net)
+        if weights:  # which backbone weights the run started from (params, and one readable tag)
+            from mlflow.entities import Param
+
+            mlflow_client.log_batch(run_id, params=[Param(k, v) for k, v in weights.items()])
+            sha = weights["weights.sha256"]
+            mlflow_client.set_tag(run_id, "weights", f"{weights['weights.backbone']} {weights['weights.source']}"
+                                  + (f" sha256:{sha[:16]}" if sha else ""))
     elif rank == 0:
         mlflow_client.update_run(run_id, status="RUNNING")
         mlflow_client.set_tag(run_id, "resumed_from", ckpt_path or "scratch")
