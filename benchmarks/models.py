@@ -3,11 +3,12 @@
     python benchmarks/models.py --preset paper --out reports/benchmarks/models.json [--threads N]
         [--iters 10] [--rounds 5] [--train-batch B] [--train-steps 3] [--only cvt-4cam]
 
-Both model variants (``model.variant``, docs/models.md) on the preset's camera images (paper: 256 x 144):
-``cvt-3cam``, ``cvt-4cam``, ``unet-4cam`` are the ``study`` variant, ``cvt-3cam-fast``, ``cvt-4cam-fast`` the
-``fast`` one (it changes only the CVT, so the UNet is measured once), and ``cvt-4cam-study+resize``,
-``+taps``, ``+decoder`` each add one of the fast variant's choices to the study CVT (what each costs and
-saves). Every entry has ``variant``, ``overrides``, ``params``, ``gflops`` (forward, batch 1,
+Every registered model (``bevbench.models.registry``) at the camera counts of the sweep grids, on the preset's
+camera images (paper: 256 x 144): ``cvt-3cam``, ``cvt-4cam``, ``unet-4cam``, ``lift-3cam``, ``lift-4cam`` in the
+``study`` variant, ``cvt-3cam-fast``, ``cvt-4cam-fast`` in the ``fast`` one (it changes only the CVT's section),
+and ``cvt-4cam-study+resize``, ``+taps``, ``+decoder`` each add one of the fast variant's choices to the study
+CVT (what each costs and saves). Backbone weights are random (``model.pretrained`` does not change the speed,
+and the paper's ImageNet B4 needs a model hub). Every entry has ``variant``, ``overrides``, ``params``, ``gflops`` (forward, batch 1,
 torch.utils.flop_counter.FlopCounterMode, 1 multiply-add = 2 FLOPs; CPU flash-attention counted with torch's
 SDPA formula), ``infer_fps_b1`` (eval + ``inference_mode`` + channels_last, 5 warm-up passes, then
 ``--rounds`` rounds of ``--iters`` passes at batch 1; the best round's frames/s, because the box is shared;
@@ -34,29 +35,37 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from synthetic_batch import synthetic_batch  # noqa: E402  (shared with the other benchmark)
 
-#: The fast variant's choices, each measured alone on top of the study CVT (keys of MODEL_VARIANTS["fast"]).
+#: The fast variant's choices, each measured alone on top of the study model they change (keys of
+#: MODEL_VARIANTS["fast"], all in one model's section ``model.<name>.*``).
 CHOICES = {
-    "resize": ("model.cvt_image_height", "model.cvt_image_width"),
-    "taps": ("model.cvt_taps",),
-    "decoder": ("model.decoder_channels",),
+    "resize": ("model.cvt.image_height", "model.cvt.image_width"),
+    "taps": ("model.cvt.taps",),
+    "decoder": ("model.cvt.decoder_channels",),
 }
 
 
 def entries() -> dict[str, tuple[str, int, dict]]:
-    """Benchmark entry -> (model name, cameras, dotted overrides incl. ``model.variant``)."""
-    from bevbench.config import MODEL_VARIANTS
+    """Benchmark entry -> (model name, cameras, dotted overrides incl. ``model.variant``): every registered model
+    (``bevbench.models.registry``) at each camera count the sweep grids give it (4 for a model in no grid), each
+    named variant that changes its own section (``-fast``), and the fast variant's choices one at a time."""
+    from bevbench.config import EXTENDED_GRID, MODEL_VARIANTS
+    from bevbench.models import registry
 
     fast = MODEL_VARIANTS["fast"]
     assert sorted(k for keys in CHOICES.values() for k in keys) == sorted(fast), "CHOICES must cover the fast variant"
-    out = {
-        "cvt-3cam": ("cvt", 3, {"model.variant": "study"}),
-        "cvt-4cam": ("cvt", 4, {"model.variant": "study"}),
-        "unet-4cam": ("unet", 4, {"model.variant": "study"}),
-        "cvt-3cam-fast": ("cvt", 3, {"model.variant": "fast"}),
-        "cvt-4cam-fast": ("cvt", 4, {"model.variant": "fast"}),
-    }
+    layouts: dict[str, set[int]] = {}
+    for e in EXTENDED_GRID:
+        layouts.setdefault(e["model"], set()).add(int(e["cameras"]))
+    out = {}
+    for name in registry.names():
+        for n in sorted(layouts.get(name, {4})):
+            out[f"{name}-{n}cam"] = (name, n, {"model.variant": "study"})
+            for variant, deltas in MODEL_VARIANTS.items():
+                if variant != "study" and any(k.startswith(f"model.{name}.") for k in deltas):
+                    out[f"{name}-{n}cam-{variant}"] = (name, n, {"model.variant": variant})
     for choice, keys in CHOICES.items():
-        out[f"cvt-4cam-study+{choice}"] = ("cvt", 4, {"model.variant": "study", **{k: fast[k] for k in keys}})
+        name = keys[0].split(".")[1]
+        out[f"{name}-4cam-study+{choice}"] = (name, 4, {"model.variant": "study", **{k: fast[k] for k in keys}})
     return out
 
 
@@ -227,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             name, n_cam, overrides = VARIANTS[key]
             mcfg = apply_overrides(cfg, {**overrides, "model.name": name}).model
             torch.manual_seed(0)
-            model = build_model(mcfg, cfg.bev, n_cam, image_hw).to(device).eval()
+            model = build_model(mcfg, cfg.bev, n_cam, image_hw, init_weights=False).to(device).eval()
             b1 = _to(synthetic_batch(cfg, n_cam, 1), device)
             progress.update(task, description=f"{key}: flops")
             res = {"variant": mcfg.variant, "overrides": overrides, "params": count_parameters(model),

@@ -38,8 +38,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from synthetic_batch import synthetic_batch  # noqa: E402  (shared with the other benchmark)
 
-#: Benchmark variants: key -> (model name, cameras). The grid's losses do not change a step's cost much.
-VARIANTS = {"cvt-3cam": ("cvt", 3), "cvt-4cam": ("cvt", 4), "unet-4cam": ("unet", 4)}
+
+
+def _entries() -> dict[str, tuple[str, int]]:
+    """Benchmark variants: key -> (model name, cameras): every registered model at each camera count the sweep
+    grids give it (4 for a model in no grid). The grid's losses do not change a step's cost much."""
+    from bevbench.config import EXTENDED_GRID
+    from bevbench.models import registry
+
+    layouts: dict[str, set[int]] = {}
+    for e in EXTENDED_GRID:
+        layouts.setdefault(e["model"], set()).add(int(e["cameras"]))
+    return {f"{m}-{n}cam": (m, n) for m in registry.names() for n in sorted(layouts.get(m, {4}))}
+
+
+VARIANTS = _entries()
 
 
 def _synthetic_module(cfg, n_cameras: int):
@@ -54,7 +67,7 @@ def _synthetic_module(cfg, n_cameras: int):
         def __init__(self):
             super().__init__()
             hw = (int(cfg.loader.image_height), int(cfg.loader.image_width))
-            self.net = build_model(cfg.model, cfg.bev, n_cameras, hw)
+            self.net = build_model(cfg.model, cfg.bev, n_cameras, hw, init_weights=False)  # weights: speed-neutral
             if cfg.train.channels_last:
                 self.net = self.net.to(memory_format=torch.channels_last)
             self.loss_fn = build_loss(cfg.train)
@@ -199,7 +212,7 @@ def _duration(hours: float) -> str:
 def _variants(names: list[str]) -> list[str]:
     out = []
     for name in names:
-        key = name if name in VARIANTS else f"{name}-4cam"  # "cvt" / "unet": the 4-camera variant
+        key = name if name in VARIANTS else f"{name}-4cam"  # a bare model name: its 4-camera variant
         if key not in VARIANTS:
             raise SystemExit(f"benchmarks/train.py: --models: unknown {name!r}; valid: {', '.join(VARIANTS)}")
         out.append(key)
