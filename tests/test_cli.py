@@ -8,7 +8,8 @@ from bevbench.cli import build_parser, main
 from bevbench.config import resolve
 from bevbench.data.cli_args import loader_overrides
 
-COMMANDS = ("check-data", "demo", "evaluate", "generate", "record", "report", "show-sample", "sweep", "town", "train", "ui")
+COMMANDS = ("check-data", "demo", "evaluate", "generate", "models", "record", "report", "show-sample", "sweep", "town", "train",
+            "ui", "weights")
 
 
 def test_help_lists_every_subcommand():
@@ -78,3 +79,13 @@ def test_long_commands_take_verbose(command):
     args = ["--run", "r", "--town", "T", "--data", "d"] if command == "evaluate" else ([] if command == "demo" else ["--data", "d"])
     assert build_parser().parse_args([command, *args, "--verbose"]).verbose is True
     assert build_parser().parse_args([command, *args]).verbose is False
+
+
+def test_models_lists_the_registry_with_each_models_section():
+    from bevbench.models import registry
+
+    out = subprocess.run([sys.executable, "-m", "bevbench.cli", "models", "--preset", "smoke"], capture_output=True, text=True,
+                         check=True).stdout
+    for name in registry.names():
+        assert f"\n  {name}: " in out and f"model.{name}." in out, name
+    assert "model.cvt.dim = 32" in out  # the smoke preset's value, not the default 128

@@ -1,4 +1,4 @@
-"""``bevbench train``: train one model (CVT or UNet) on a dataset folder, tracked in MLflow."""
+"""``bevbench train``: train one registered model (CVT, UNet, lift, ...) on a dataset folder, tracked in MLflow."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,7 +15,7 @@ def register(subparsers) -> None:
         "Checkpoints (best.ckpt by val/loss, last.ckpt) go to <train.runs_dir>/<run name>/; metrics, the config, "
         "checkpoints and per-epoch prediction figures go to MLflow. --resume continues a killed run.",
     )
-    p.add_argument("--model", default=None, help="cvt | unet (default: the preset's model.name)")
+    p.add_argument("--model", default=None, help="a registered model (`bevbench models` lists them; default: the preset's model.name)")
     p.add_argument("--cameras", default=None, help="3 | 4 (default: the preset's loader.cameras)")
     p.add_argument("--loss", default=None, help="focal | l1 (default: the preset's train.loss)")
     p.add_argument("--preset", default="paper", help="config preset: smoke | quick | paper (default: paper)")
