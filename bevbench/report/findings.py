@@ -1,23 +1,20 @@
 """The study's claims checked on a sweep: the findings scorecard (``## Findings`` in ``report.md``, ``findings``
 in ``report.json``).
 
-Every finding is a list of *comparisons* ``A > B`` (or ``A ≥ B``) between two numbers of the sweep. A number is
-a mean over seeds (one value per child run of a model, i.e. per seed) with the half-width ``h`` of its 95%
-t-interval (:func:`bevbench.report.tables.mean_ci`; ``h = 0`` with one seed). A comparison
+Each finding is a list of comparisons judged as :mod:`bevbench.report.claims` says (means over seeds, 95%
+t-intervals, holds / fails / overlap; reproduced / not reproduced / inconclusive / not checked). Verdicts are given
+at the fixed threshold (metrics ``<town>/iou_<ch>``), at the validation-selected thresholds (``<town>/iou_<ch>_valthr``;
+"thresholds absent" when no run carries them), and on the study's own numbers (:mod:`bevbench.report.reference`)
+where the claim can be computed from its tables. Run names are ``{model}-{loss}-{n}cam``.
 
-* *holds* when ``A > B`` (``A ≥ B``) on the means, and *fails* otherwise, **unless** one side has several seeds
-  and the intervals ``[A - hA, A + hA]`` and ``[B - hB, B + hB]`` overlap (and are not both of zero width, i.e.
-  identical values): then it *overlaps*;
-* where ``B`` is scaled or shifted (``1.5 × loss``, ``IoU - 0.01``) the interval is scaled or shifted with it;
-* quantities derived from several runs (differences, means over layouts) are formed per seed, on the seeds
-  the runs share, and the mean / interval is taken over those per-seed values.
+F0  The models use their cameras: every model's road vision gain (IoU minus the IoU of the blind pass, every camera
+    image the normalisation's mean image) is at least 0.05 on the report's town: one comparison per model
+    (:func:`bevbench.report.vision.f0`). Ours, not the study's: the precondition of reading F1-F7 as claims about
+    seeing; any registered model takes part.
 
-A finding is **reproduced** when all its comparisons hold, **not reproduced** when any fails, **inconclusive**
-when none fails but some overlap, and **not checked** when the sweep lacks every run or metric it needs (which
-ones is noted). Verdicts are given at the fixed threshold (metrics ``<town>/iou_<ch>``), at the
-validation-selected thresholds (``<town>/iou_<ch>_valthr``; "thresholds absent" when no run carries them), and
-on the study's own numbers (:mod:`bevbench.report.reference`) where the claim can be computed from its tables.
-Run names are ``{model}-{loss}-{n}cam``; "pairs" match a UNet with the CVT of the same loss and cameras.
+F1-F7 are the study's claims about its two architectures, the model names of the study grid
+(``bevbench.config.STUDY_MODELS``: ``CVT``, ``UNET`` below, "cvt" and "unet"); "pairs" match a UNet run with the
+CVT run of the same loss and cameras. Runs of any other model are not part of them.
 
 F1  Town02, every CVT (model ``cvt``) beats every UNet on road and on trajectory (``route``): one comparison
     ``CVT > UNet`` per CVT model x UNet model x channel.
@@ -45,194 +42,25 @@ F7  4 cameras do not beat 3 cameras at the same training budget, on mean IoU (th
 from __future__ import annotations
 
 import math
-import re
-from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import pandas as pd
 
+from bevbench.report.claims import (  # noqa: F401  (re-exported: the scorecard's vocabulary)
+    CVT, FAILS, HOLDS, INCONCLUSIVE, NOT_CHECKED, NOT_REPRODUCED, OVERLAP, REPRODUCED, TEST_TOWN, TRAIN_TOWN, UNET, _NAME,
+    Check, Finding, Inputs, Outcome, Stat, judge,
+)
 from bevbench.report.reference import VAL_LOSS_EXCESS, study_runs
-from bevbench.report.tables import mean_ci, order_models
 from bevbench.report.thresholds import SUFFIX as VALTHR
 from bevbench.report.thresholds import has_valthr
+from bevbench.report.vision import VISION_MARGIN, f0
 
-REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE, NOT_CHECKED = "reproduced", "not reproduced", "inconclusive", "not checked"
-HOLDS, FAILS, OVERLAP = "holds", "fails", "overlap"
-TRAIN_TOWN, TEST_TOWN = "Town01", "Town02"
 #: "Well above" in F4: UNet's final validation loss at least this many times CVT's.
 WELL_ABOVE = 1.5
 #: IoU margin of "at least as good" (F6) and "do not beat" (F7).
 MARGIN = 0.01
 BUDGET_PARAMS = ("train.max_steps", "train.epochs", "train.batch_size")
-_NAME = re.compile(r"^(?P<model>[a-z0-9]+)-(?P<loss>[a-z0-9]+)-(?P<cams>\d+)cam$")
 _CHANNEL = {"road": "road", "route": "trajectory", "lane": "lane"}
-
-
-# ----------------------------------------------------------------------------------------------- comparisons
-@dataclass(frozen=True)
-class Stat:
-    """A mean over seeds, the half-width of its 95% interval (NaN with one value) and the number of values."""
-
-    mean: float
-    half: float
-    n: int
-
-    @classmethod
-    def of(cls, values: Iterable[float]) -> "Stat":
-        return cls(*mean_ci(list(values)))
-
-    @property
-    def ok(self) -> bool:
-        return self.n > 0 and math.isfinite(self.mean)
-
-    def bounds(self) -> tuple[float, float]:
-        h = self.half if math.isfinite(self.half) else 0.0
-        return self.mean - h, self.mean + h
-
-    def affine(self, factor: float = 1.0, offset: float = 0.0) -> "Stat":
-        return Stat(self.mean * factor + offset, self.half * abs(factor), self.n)
-
-    def text(self) -> str:
-        ci = f" ± {self.half:.3f}" if math.isfinite(self.half) else ""
-        return f"{self.mean:.3f}{ci}" + (f", {self.n} seeds" if self.n > 1 else "")
-
-
-def judge(a: Stat, b: Stat, strict: bool = True) -> str:
-    """``holds`` / ``fails`` / ``overlap`` for the claim ``a > b`` (``a ≥ b`` when not ``strict``): module docstring."""
-    (alo, ahi), (blo, bhi) = a.bounds(), b.bounds()
-    if (a.n > 1 or b.n > 1) and (ahi > alo or bhi > blo) and alo <= bhi and blo <= ahi:
-        return OVERLAP
-    return HOLDS if (a.mean > b.mean if strict else a.mean >= b.mean) else FAILS
-
-
-@dataclass(frozen=True)
-class Check:
-    """One comparison ``a > b`` (``relation`` ">" or "≥") of a finding, with what it is about and a note."""
-
-    what: str
-    a_name: str
-    a: Stat
-    relation: str
-    b_name: str
-    b: Stat
-    note: str = ""
-
-    @property
-    def outcome(self) -> str:
-        return judge(self.a, self.b, strict=self.relation == ">")
-
-    def text(self) -> str:
-        note = f"; {self.note}" if self.note else ""
-        return f"{self.what}: {self.a_name} ({self.a.text()}) {self.relation} {self.b_name} ({self.b.text()}): {self.outcome}{note}"
-
-    @property
-    def margin(self) -> float:
-        return self.a.mean - self.b.mean
-
-    def to_dict(self) -> dict[str, Any]:
-        side = lambda s: {"mean": _num(s.mean), "ci": _num(s.half), "n": s.n}  # noqa: E731
-        return {"what": self.what, "a": self.a_name, "a_value": side(self.a), "relation": self.relation, "b": self.b_name,
-                "b_value": side(self.b), "outcome": self.outcome, "note": self.note}
-
-
-def _num(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-
-@dataclass
-class Outcome:
-    """The verdict of a finding under one set of numbers, its comparisons and notes (missing data ...)."""
-
-    verdict: str
-    checks: list[Check] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-
-    @classmethod
-    def conclude(cls, checks: list[Check], notes: list[str]) -> "Outcome":
-        outcomes = [c.outcome for c in checks]
-        verdict = (NOT_CHECKED if not checks else NOT_REPRODUCED if FAILS in outcomes else INCONCLUSIVE if OVERLAP in outcomes else REPRODUCED)
-        return cls(verdict, checks, list(dict.fromkeys(notes)))
-
-    def tally(self) -> str:
-        if not self.checks:
-            return "; ".join(self.notes) or "no comparison"
-        counts = {o: sum(c.outcome == o for c in self.checks) for o in (HOLDS, FAILS, OVERLAP)}
-        n = len(self.checks)
-        return f"{counts[HOLDS]} of {n} comparison{'s hold' if n > 1 else ' holds'}" + "".join(f", {counts[o]} {o}" for o in (FAILS, OVERLAP) if counts[o])
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"verdict": self.verdict, "checks": [c.to_dict() for c in self.checks], "notes": self.notes}
-
-
-@dataclass
-class Finding:
-    """One claim of the study and its verdicts: at 0.5 (``fixed``), at the val-selected thresholds (``valthr``,
-    None when the runs carry none) and on the study's own numbers (``study``)."""
-
-    id: str
-    claim: str
-    study_says: str
-    fixed: Outcome
-    valthr: Outcome | None
-    study: Outcome
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"id": self.id, "claim": self.claim, "study_says": self.study_says, "fixed": self.fixed.to_dict(),
-                "valthr": None if self.valthr is None else self.valthr.to_dict(), "study": self.study.to_dict()}
-
-
-# ----------------------------------------------------------------------------------------------- sweep access
-@dataclass
-class Inputs:
-    """What the findings read: the sweep's ``runs`` (or :func:`bevbench.report.reference.study_runs`), the
-    per-frame IoU of the report's ``town`` (None for the study) and the metric suffix ("" or ``_valthr``)."""
-
-    runs: pd.DataFrame
-    per_frame: pd.DataFrame | None
-    town: str
-    suffix: str = ""
-    notes: list[str] = field(default_factory=list)
-
-    def family(self, model: str) -> list[str]:
-        return order_models(self.runs.loc[self.runs["model"] == model, "label"])
-
-    def by_seed(self, label: str, column: str) -> pd.Series:
-        """The values of ``column`` of ``label``'s runs, one per seed (finite only)."""
-        if column not in self.runs.columns:
-            return pd.Series(dtype=float)
-        sub = self.runs[self.runs["label"] == label]
-        return pd.to_numeric(sub[column], errors="coerce").groupby(sub["seed"]).mean().dropna()
-
-    def iou(self, label: str, town: str, key: str) -> pd.Series:
-        return self.by_seed(label, f"metrics.{town}/iou_{key}{self.suffix}")
-
-    def stat(self, series: pd.Series, what: str) -> Stat | None:
-        """``Stat`` of the per-seed ``series``, or None (and a note naming ``what``) when it is empty."""
-        s = Stat.of(series)
-        if not s.ok:
-            self.notes.append(f"no {what}")
-            return None
-        return s
-
-    def pairs(self, model_a: str, model_b: str, vary: str = "model") -> list[tuple[str, str]]:
-        """(``a``, ``b``) labels named ``{model}-{loss}-{n}cam``: ``vary="model"`` pairs ``model_a`` with
-        ``model_b`` at the same loss and cameras; ``vary="cams"`` pairs ``-{model_a}cam`` with ``-{model_b}cam``
-        of the same model and loss."""
-        labels = set(self.runs["label"])
-        out = []
-        for a in order_models(labels):
-            m = _NAME.match(a)
-            if not m:
-                continue
-            if vary == "model" and m["model"] == model_a:
-                b = f"{model_b}-{m['loss']}-{m['cams']}cam"
-            elif vary == "cams" and m["cams"] == model_a:
-                b = f"{m['model']}-{m['loss']}-{model_b}cam"
-            else:
-                continue
-            if b in labels:
-                out.append((a, b))
-        return out
 
 
 def _mean_iou(inp: Inputs, label: str, town: str) -> pd.Series:
@@ -243,7 +71,7 @@ def _mean_iou(inp: Inputs, label: str, town: str) -> pd.Series:
 # ----------------------------------------------------------------------------------------------- the claims
 def f1(inp: Inputs) -> Outcome:
     checks = []
-    cvts, unets = inp.family("cvt"), inp.family("unet")
+    cvts, unets = inp.family(CVT), inp.family(UNET)
     if not cvts or not unets:
         return Outcome.conclude([], [f"the sweep needs CVT and UNet runs (has CVT: {len(cvts)}, UNet: {len(unets)})"])
     for key in ("road", "route"):
@@ -260,7 +88,7 @@ def f2(inp: Inputs) -> Outcome:
     checks = []
     for town in (TRAIN_TOWN, TEST_TOWN):
         best = {}
-        for model in ("unet", "cvt"):
+        for model in (UNET, CVT):
             stats = {m: Stat.of(inp.iou(m, town, "lane")) for m in inp.family(model)}
             stats = {m: s for m, s in stats.items() if s.ok}
             if stats:
@@ -268,14 +96,14 @@ def f2(inp: Inputs) -> Outcome:
             else:
                 inp.notes.append(f"no {town}/iou_lane{inp.suffix} of any {model.upper()} run")
         if len(best) == 2:
-            (u, a), (c, b) = best["unet"], best["cvt"]
+            (u, a), (c, b) = best[UNET], best[CVT]
             checks.append(Check(f"{town} lane, best of each family", u, a, ">", c, b, f"{a.mean - b.mean:+.3f}"))
     return Outcome.conclude(checks, inp.notes)
 
 
 def f3(inp: Inputs) -> Outcome:
     checks = []
-    for u, c in inp.pairs("unet", "cvt"):
+    for u, c in inp.pairs(UNET, CVT):
         drops = {m: inp.iou(m, TRAIN_TOWN, "road") - inp.iou(m, TEST_TOWN, "road") for m in (u, c)}
         a = inp.stat(drops[u].dropna(), f"Town01 and Town02 road IoU{inp.suffix} of {u}")
         b = inp.stat(drops[c].dropna(), f"Town01 and Town02 road IoU{inp.suffix} of {c}")
@@ -288,7 +116,7 @@ def f3(inp: Inputs) -> Outcome:
 
 def f4(inp: Inputs) -> Outcome:
     checks = []
-    for u, c in inp.pairs("unet", "cvt"):
+    for u, c in inp.pairs(UNET, CVT):
         val = {m: inp.stat(inp.by_seed(m, "metrics.val/loss"), f"val/loss of {m}") for m in (u, c)}
         if val[u] and val[c]:
             excess = val[u].mean / val[c].mean - 1.0 if val[c].mean else math.nan
@@ -321,7 +149,7 @@ def f5(inp: Inputs) -> Outcome:
         return table.loc[label, s].dropna() if label in table.index.get_level_values(0) else pd.Series(dtype=float)
 
     checks = []
-    for u, c in inp.pairs("unet", "cvt"):
+    for u, c in inp.pairs(UNET, CVT):
         for s in ("turn", "junction"):
             if s not in segs:
                 inp.notes.append(f"no {s} frames in {inp.town}")
@@ -338,20 +166,20 @@ def f5(inp: Inputs) -> Outcome:
             b = inp.stat(rel[s], f"per-frame IoU of {u} and {c} on {s}") if s != "straight" else None
             if a and b:
                 checks.append(Check(f"{inp.town} {u} − {c}, mean IoU", "on straight", a, ">", f"on {s}", b))
-    if not inp.pairs("unet", "cvt"):
+    if not inp.pairs(UNET, CVT):
         inp.notes.append("no UNet/CVT pair of the same loss and cameras")
     return Outcome.conclude(checks, inp.notes)
 
 
 def f6(inp: Inputs) -> Outcome:
-    layouts = [n for n in sorted({int(_NAME.match(lb)["cams"]) for lb in inp.family("cvt") if _NAME.match(lb)})
-               if {f"cvt-l1-{n}cam", f"cvt-focal-{n}cam"} <= set(inp.runs["label"])]
+    layouts = [n for n in sorted({int(_NAME.match(lb)["cams"]) for lb in inp.family(CVT) if _NAME.match(lb)})
+               if {f"{CVT}-l1-{n}cam", f"{CVT}-focal-{n}cam"} <= set(inp.runs["label"])]
     if not layouts:
-        return Outcome.conclude([], ["no camera layout with both cvt-l1 and cvt-focal runs"])
-    per = {loss: pd.concat([inp.iou(f"cvt-{loss}-{n}cam", TEST_TOWN, "road") for n in layouts], axis=1).dropna().mean(axis=1) for loss in ("l1", "focal")}
+        return Outcome.conclude([], [f"no camera layout with both {CVT}-l1 and {CVT}-focal runs"])
+    per = {loss: pd.concat([inp.iou(f"{CVT}-{loss}-{n}cam", TEST_TOWN, "road") for n in layouts], axis=1).dropna().mean(axis=1) for loss in ("l1", "focal")}
     where = ", ".join(f"{n} cams" for n in layouts)
-    a = inp.stat(per["l1"], f"{TEST_TOWN}/iou_road{inp.suffix} of every cvt-l1 layout")
-    b = inp.stat(per["focal"], f"{TEST_TOWN}/iou_road{inp.suffix} of every cvt-focal layout")
+    a = inp.stat(per["l1"], f"{TEST_TOWN}/iou_road{inp.suffix} of every {CVT}-l1 layout")
+    b = inp.stat(per["focal"], f"{TEST_TOWN}/iou_road{inp.suffix} of every {CVT}-focal layout")
     checks = []
     if a and b:
         checks.append(Check(f"{TEST_TOWN} road, CVT, mean over {where}", "L1", a, "≥", f"focal − {MARGIN:g}", b.affine(1.0, -MARGIN),
@@ -373,9 +201,9 @@ def _budget(inp: Inputs, a: str, b: str) -> str:
 
 def f7(inp: Inputs) -> Outcome:
     checks = []
-    pairs = inp.pairs("4", "3", vary="cams")
+    pairs = [(a, b) for a, b in inp.pairs("4", "3", vary="cams") if _NAME.match(a)["model"] in (CVT, UNET)]  # the study's models
     if not pairs:
-        inp.notes.append("no model with both 4- and 3-camera runs of the same loss")
+        inp.notes.append(f"no {CVT} or {UNET} model with both 4- and 3-camera runs of the same loss")
     for four, three in pairs:
         differ = _budget(inp, four, three)
         if differ:
@@ -392,6 +220,7 @@ def f7(inp: Inputs) -> Outcome:
 
 #: (id, claim, what the study says, check function, uses IoU thresholds)
 CLAIMS: tuple[tuple[str, str, str, Callable[[Inputs], Outcome], bool], ...] = (
+    ("F0", f"the models use their cameras: every model's road vision gain ≥ {VISION_MARGIN:g}", "no blind numbers", f0, True),
     ("F1", "every CVT beats every UNet on road and on trajectory in Town02", "Table 3", f1, True),
     ("F2", "the best UNet beats the best CVT on lanes (Town01 and Town02)", "Tables 2 and 3", f2, True),
     ("F3", "UNet loses more road IoU than CVT from Town01 to Town02", "Tables 2 and 3", f3, True),
@@ -405,7 +234,7 @@ CLAIMS: tuple[tuple[str, str, str, Callable[[Inputs], Outcome], bool], ...] = (
 
 
 def scorecard(runs: pd.DataFrame, per_frame: pd.DataFrame | None, town: str) -> list[Finding]:
-    """Every finding of :data:`CLAIMS` on the sweep's ``runs`` (and ``per_frame`` IoU of ``town`` for F5)."""
+    """Every finding of :data:`CLAIMS` on the sweep's ``runs`` (and ``per_frame`` IoU of ``town`` for F5), F0 first."""
     valthr = any(has_valthr(runs, t) for t in (TRAIN_TOWN, TEST_TOWN))
     study = study_runs()
     out = []

@@ -43,6 +43,9 @@ IOU: dict[str, dict[str, dict[str, float]]] = {
         "cvt-l1-3cam": {"road": 0.8823, "route": 0.7935, "lane": 0.3099},
     },
 }
+#: The weights the study's models started from (its collector's code, gustavokcouto/bev_transformer, builds the
+#: backbone with ``EfficientNet.from_pretrained('efficientnet-b4')``): the ``Weights`` cell of its rows.
+STUDY_WEIGHTS = "efficientnet-b4 ImageNet (the study's code)"
 #: The study's loss-curve claim: UNet's final Town01 validation loss relative to CVT's, minus one (+156%).
 VAL_LOSS_EXCESS = 1.56
 SOURCE_COLUMN = "source"
