@@ -148,3 +148,42 @@ def test_ddp_sweep_sigkill_launcher_then_rerun_resumes(tmp_path, ddp_data):
     run_dir = Path(child.data.tags["run_dir"])
     assert _load(run_dir / "last.ckpt")["global_step"] == 3
     assert _load(run_dir / "best.ckpt")["hyper_parameters"]["config"]["train"]["devices"] == "2"
+
+
+def test_ddp_validation_is_reduced_over_the_ranks(tmp_path, ddp_data):
+    """val/loss and the validation IoUs of a 2-process DDP fit are those of the whole validation split: equal (1e-5)
+    to one process validating the same weights on the same data and seed; best.ckpt is chosen on that value."""
+    import lightning as L
+    from mlflow import MlflowClient
+
+    from bevbench.data.datamodule import BevDataModule
+    from bevbench.training.module import load_checkpoint
+
+    entry = tmp_path / "entry.py"
+    entry.write_text(ENTRY)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    # validation on Town01:00 (4 frames): 2 per rank under DDP, one batch of 4 in one process
+    argv = [sys.executable, str(entry), "train", "--preset", "smoke", "--data", str(ddp_data), *DDP, "--epochs", "2",
+            "--tracking-uri", uri, "--set", "loader.train=Town01:01-02", "--set", "train.log_images=false"]
+    proc = subprocess.run(argv, env=_env(tmp_path / "rc"), cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    client, runs = _experiment_runs(uri)
+    run = runs[0]
+    hist = {k: sorted(client.get_metric_history(run.info.run_id, k), key=lambda m: m.step)
+            for k in ("val/loss", "val/iou_road", "val/iou_lane", "val/iou_route", "val/loss_road")}
+    assert all(len(h) == 2 for h in hist.values())  # one validation per epoch, logged once
+
+    run_dir = tmp_path / "runs" / "cvt-focal-4cam"
+    last = load_checkpoint(run_dir / "last.ckpt")  # the weights the second validation ran with
+    cfg = last.cfg
+    one = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                    enable_model_summary=False)
+    got = one.validate(last, datamodule=BevDataModule(cfg, ddp_data), verbose=False)[0]
+    for key, h in hist.items():
+        assert h[-1].value == pytest.approx(got[key], abs=1e-5), key
+
+    best = _load(run_dir / "best.ckpt")
+    state = next(v for k, v in best["callbacks"].items() if k.startswith("ModelCheckpoint"))
+    losses = [m.value for m in hist["val/loss"]]
+    assert float(state["best_model_score"]) == pytest.approx(min(losses), abs=1e-6)  # chosen on the reduced value
+    assert best["epoch"] == losses.index(min(losses))  # the epoch of the lowest reduced val/loss

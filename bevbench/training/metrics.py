@@ -81,6 +81,32 @@ class BevIoU(Metric):
         return {f"iou_{c}": values[i] for i, c in enumerate(self.channels)}
 
 
+class EpochMean(Metric):
+    """The sample-weighted mean of a vector of K values over an epoch (a split's loss and its per-channel parts).
+
+    State: ``total [K]`` (sum of value x weight) and ``weight`` (sum of weights), float64, sum-reduced over DDP
+    processes when :meth:`compute` runs (once per epoch, on every rank in the same order: the module's epoch-end
+    hooks), so the logged mean is over the whole split, not rank 0's share. The same as Lightning's
+    ``on_epoch=True`` mean weighted by ``batch_size`` in one process.
+    """
+
+    full_state_update = False
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.add_state("total", torch.zeros(int(size), dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("weight", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, values: torch.Tensor, weight: float) -> None:
+        """``values [K]`` of one batch, weighted by ``weight`` (its sample count)."""
+        self.total += values.detach().to(torch.float64).reshape(-1) * float(weight)
+        self.weight += float(weight)
+
+    def compute(self) -> torch.Tensor:
+        """The mean ``[K]`` (float32; NaN before any update)."""
+        return (self.total / self.weight).float()
+
+
 class ThresholdGridIoU(Metric):
     """Dataset-level IoU per channel at every threshold of a fixed grid (``prob > t``, as torchmetrics' Jaccard).
 

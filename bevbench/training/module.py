@@ -35,7 +35,7 @@ from bevbench.config import CAMERA_LAYOUTS, Config
 from bevbench.errors import BevbenchError
 from bevbench.models.backbone import Backbone
 from bevbench.training.losses import build_loss
-from bevbench.training.metrics import BevIoU, FrameIoUTable, ThresholdGridIoU, per_frame_iou
+from bevbench.training.metrics import BevIoU, EpochMean, FrameIoUTable, ThresholdGridIoU, per_frame_iou
 
 SPLITS = ("train", "val", "test")
 
@@ -101,6 +101,8 @@ class BevModule(L.LightningModule):
         self.loss_fn = build_loss(self.cfg.train, self.channels)
         self.threshold = float(self.cfg.train.threshold)
         self.iou = nn.ModuleDict({f"{s}_iou": BevIoU(self.threshold, self.channels) for s in SPLITS})  # "train" is a Module attribute
+        #: per split: the epoch's mean loss and per-channel losses, reduced over DDP ranks once at epoch end
+        self.losses = nn.ModuleDict({f"{s}_loss": EpochMean(1 + len(self.channels)) for s in SPLITS})
         #: Metric prefix of test-stage logs (``evaluate(split_name=...)`` sets it; default "test").
         self.eval_split = "test"
         #: Per-frame IoU rows of the last test run (FRAME_COLUMNS).
@@ -132,10 +134,8 @@ class BevModule(L.LightningModule):
         loss, per_channel = self.loss_fn(logits, target)  # [], [C]
         probs = torch.sigmoid(logits.detach().float())  # [B,C,h,w]
         self.iou[f"{split}_iou"].update(probs, target)
-        bs = target.shape[0]
-        self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, prog_bar=split != "train")
-        for i, name in enumerate(self.channels):
-            self.log(f"{prefix}/loss_{name}", per_channel[i], on_step=False, on_epoch=True, batch_size=bs)
+        self.losses[f"{split}_loss"].update(torch.cat([loss.detach().reshape(1), per_channel.detach().reshape(-1)]),
+                                            weight=target.shape[0])
         return loss, probs
 
     def _route_dropout(self, batch: dict[str, Any]) -> dict[str, Any]:
@@ -173,6 +173,15 @@ class BevModule(L.LightningModule):
 
     # ------------------------------------------------------------------------------------------- epoch ends
     def _log_iou(self, split: str, prefix: str) -> None:
+        """Log the split's epoch metrics: ``{prefix}/loss``, ``loss_<channel>`` and ``iou_<channel>``, each computed
+        once from metric state reduced over the DDP ranks (so ``val/loss``, which picks best.ckpt, is the whole
+        validation set's on every rank), then reset."""
+        losses = self.losses[f"{split}_loss"]
+        if int(losses.weight.item()) > 0 or torch.distributed.is_available() and torch.distributed.is_initialized():
+            mean = losses.compute()  # [1+C], synced over the ranks here
+            self.log(f"{prefix}/loss", mean[0], prog_bar=split != "train")
+            self.log_dict({f"{prefix}/loss_{c}": mean[1 + i] for i, c in enumerate(self.channels)})
+        losses.reset()
         values = self.iou[f"{split}_iou"].compute()
         self.log_dict({f"{prefix}/{k}": v for k, v in values.items()}, prog_bar=split != "train")
         self.iou[f"{split}_iou"].reset()
@@ -185,10 +194,12 @@ class BevModule(L.LightningModule):
             self._log_iou("val", "val")
         else:
             self.iou["val_iou"].reset()
+            self.losses["val_loss"].reset()
 
     def on_test_epoch_start(self) -> None:
         self.frame_table = FrameIoUTable(self.channels)
         self.iou["test_iou"].reset()
+        self.losses["test_loss"].reset()
         self.grid_iou.reset()
         self.blind_iou.reset()
         self.blind_grid_iou.reset()
