@@ -15,10 +15,13 @@ def register(subparsers) -> None:
     p.add_argument("--sweep", default=None, metavar="RUN_ID", help="parent run id of the sweep (default: the latest sweep)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: reports/<sweep id>/<town>/)")
     p.add_argument("--data", default=None, metavar="DIR", help="dataset folder (default: the one recorded on the sweep)")
-    p.add_argument("--route", type=int, default=None, help="route id for the frame and route figures (default: the lowest)")
-    p.add_argument("--frame", type=int, default=None, help="frame number for Table 1 and the inference grid (default: mid-route)")
-    p.add_argument("--models", nargs="+", default=None, metavar="MODEL", help="models for loss curves / route figure, e.g. cvt-l1-4cam")
-    p.add_argument("--speed-frames", type=int, default=5, help="frames timed per model at batch 1 (default 5)")
+    p.add_argument("--route", type=int, default=None, help="route id for the frame and route figures (default: that of the default frame)")
+    p.add_argument("--frame", type=int, default=None,
+                   help="frame number for Table 1 and the inference grid (default: a T-junction frame, else a junction frame, else mid-route)")
+    p.add_argument("--models", nargs="+", default=None, metavar="MODEL",
+                   help="models for loss curves / route figure, e.g. cvt-l1-4cam (default: all / the best run of each model)")
+    p.add_argument("--speed-frames", type=int, default=5,
+                   help="frames per timed round at batch 1; each architecture is timed once, best of 5 rounds (default 5)")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
     p.add_argument("--no-log", action="store_true", help="do not log the report onto the sweep's parent run")
     p.set_defaults(func=run)

@@ -11,18 +11,20 @@ what a build produced (:class:`~bevbench.report.result.ReportResult`, importable
 Outputs (file names are stable; tests and docs rely on them)::
 
     iou.md | iou.tex | iou.csv            per-channel IoU per model (paper Tables 2/3), mean ± 95% CI with seeds,
-                                          the study's rows and ours minus the study's (Δ)
+                                          the study's rows and ours minus the study's (Δ), the vision gain per
+                                          channel (IoU minus blind IoU; the blind IoU in the CSV) and the weights
     iou_valthr.md | .tex | .csv           the same at the validation-selected thresholds (runs that carry them)
-    frame.md | frame.tex | frame.csv      IoU of each model on the chosen frame (paper Table 1)
+    frame.md | frame.tex | frame.csv      IoU of each model on the chosen frame (paper Table 1; default: a T-junction)
     segments.md | segments.csv            IoU per segment type (straight / turn / junction) per model
-    efficiency.md | efficiency.csv        parameters, measured frames/s at batch 1, mean IoU
-    inference_grid.png                    inputs, ground truth and each prediction for the frame (Figures 5/6)
+    efficiency.md | efficiency.csv        parameters, frames/s at batch 1 (once per architecture), mean IoU
+    inference_grid.png                    inputs, ground truth, each prediction and its blind prediction (Figures 5/6)
     loss_curves.png                       train / val loss per epoch (training-section figure)
-    route_iou.png                         IoU along the route, CVT vs UNet, with the town map (Figures 2b/7)
+    route_iou.png                         IoU along the route, the best run of each model, with the town map (Figures 2b/7)
     segment_iou.png | speed_accuracy.png  beyond the paper
     iou_threshold.png                     IoU against the threshold per channel, fixed and selected ones marked
     summary.md                            which model wins where, generated from the numbers
-    (report.md "Findings")                the study's claims F1-F7 checked on the sweep (bevbench.report.findings)
+    (report.md "Findings")                F0 (the models use their cameras) and the study's claims F1-F7 checked on
+                                          the sweep (bevbench.report.findings)
     report.json                           the key numbers (machine-readable)
     report.md                             everything above tied together, figures inline
 """
@@ -45,10 +47,12 @@ from bevbench.report import reference  # noqa: E402
 from bevbench.report import tables as T  # noqa: E402
 from bevbench.report import thresholds as TH  # noqa: E402
 from bevbench.report.data import Sweep, load_sweep, metric_history, per_frame, threshold_curves  # noqa: E402
+from bevbench.report import vision as V  # noqa: E402
 from bevbench.report.document import json_default, report_json, report_md  # noqa: E402
+from bevbench.report.findings import scorecard  # noqa: E402
+from bevbench.report.frames import pick_frame  # noqa: E402
 from bevbench.report.inference import load_models, measure_speed, run_inference  # noqa: E402
 from bevbench.report.maps import route_path, town_map  # noqa: E402
-from bevbench.report.findings import scorecard  # noqa: E402
 from bevbench.report.result import ReportResult  # noqa: E402
 from bevbench.report.summary import default_route_models, summary_text  # noqa: E402
 
@@ -64,9 +68,10 @@ def _write(result: ReportResult, name: str, text: str) -> Path:
     return path
 
 
-def _write_table(result: ReportResult, stem: str, table: pd.DataFrame, caption: str, digits: dict[str, int] | None = None, tex: bool = True) -> None:
+def _write_table(result: ReportResult, stem: str, table: pd.DataFrame, caption: str, digits: dict[str, int] | None = None, tex: bool = True,
+                 note: str = "") -> None:
     result.tables[stem] = table
-    _write(result, f"{stem}.md", T.to_markdown(table, digits=digits))
+    _write(result, f"{stem}.md", T.to_markdown(table, digits=digits) + (f"\n{note}\n" if note else ""))
     _write(result, f"{stem}.csv", T.to_csv(table))
     if tex:
         _write(result, f"{stem}.tex", T.to_latex(table, digits=digits, caption=caption, label=f"tab:{stem}-{result.town.lower()}"))
@@ -96,23 +101,11 @@ def find_data_dir(sweep: Sweep, data_dir: str | Path | None) -> Path | None:
 
 
 
-def _pick_frame(pf: pd.DataFrame, route: int | None, frame: int | None, town: str) -> tuple[int, int]:
-    """(route, frame) to show: the given ones (checked), else the lowest route id and its middle frame."""
-    if pf.empty:
-        raise BevbenchError(f"no per-frame IoU for {town} in the sweep (was it evaluated?)", field="--town")
-    routes = sorted(pf["route"].unique())
-    if route is None:
-        route = int(routes[0])
-    elif route not in routes:
-        raise BevbenchError(f"route {route} not evaluated on {town}; evaluated routes: {', '.join(map(str, routes))}", field="--route")
-    frames = sorted(pf.loc[pf["route"] == route, "frame"].unique())
-    if frame is None:
-        frame = int(frames[len(frames) // 2])
-    elif frame not in frames:
-        raise BevbenchError(
-            f"frame {frame} not evaluated on {town} route {route:02d}; frames {frames[0]}..{frames[-1]} ({len(frames)})", field="--frame"
-        )
-    return int(route), int(frame)
+def _device() -> str:
+    """The device the report's timing ran on (the networks are loaded on the CPU)."""
+    import platform
+
+    return f"cpu ({platform.processor() or platform.machine()})"
 
 
 # ----------------------------------------------------------------------------------------------- main
@@ -132,7 +125,8 @@ def build_report(
     """Write the report of one sweep on one town (``Town01`` = validation route, ``Town02`` = test routes).
 
     ``models`` restricts the loss-curve and route figures (default: loss curves of all models, route figure
-    of the best CVT against the best UNet by mean IoU). ``data_dir`` is needed for the inference grid, the
+    of the best run of each model, e.g. the best CVT against the best UNet, by mean IoU). ``route`` / ``frame``
+    default to a junction frame, a T-junction where the ground truth shows one (:mod:`bevbench.report.frames`). ``data_dir`` is needed for the inference grid, the
     timing and the route map; without it (and none recorded on the sweep) those are skipped with a note.
     Returns the :class:`ReportResult`; raises :class:`BevbenchError` for an unknown sweep, town, route or frame.
     """
@@ -168,11 +162,18 @@ def build_report(
         ci_note = f"mean ± 95% CI (t-distribution) over {seeds} seeds" if seeds > 1 else "one seed per model"
         ref = f"; rows (study): the study's {reference.TABLES[town]}, Δ = ours minus the study's" if town in reference.TABLES else ""
         result.fixed_threshold = TH.fixed_threshold(runs)
-        _write_table(result, "iou", reference.with_reference(iou, town), f"IoU per channel on {town} at threshold {result.fixed_threshold:g} ({ci_note}){ref}")
+        families = runs.groupby("label")["model"].first().astype(str).to_dict()  # label -> its model name
+        vg = ("; vision gain: IoU minus the IoU with every camera image the weights' mean image (the route raster kept); "
+              "Weights: the backbone's starting weights")
+        shown = V.with_vision(reference.with_reference(iou, town), runs, town)
+        _write_table(result, "iou", shown, f"IoU per channel on {town} at threshold {result.fixed_threshold:g} ({ci_note}){ref}{vg}")
+        if not V.has_blind(runs, town):
+            result.notes.append(f"no {town}/blind/iou_* metrics (runs evaluated before the blind baseline): vision gains blank, F0 not checked")
         valthr = TH.valthr_table(runs, town)
         if valthr is not None:
-            _write_table(result, "iou_valthr", valthr, f"IoU per channel on {town} at the thresholds selected on the validation route ({ci_note}); "
-                         f"thr: the selected threshold, gain: over {result.fixed_threshold:g}")
+            _write_table(result, "iou_valthr", V.with_vision(valthr, runs, town, TH.SUFFIX),
+                         f"IoU per channel on {town} at the thresholds selected on the validation route ({ci_note}); "
+                         f"thr: the selected threshold, gain: over {result.fixed_threshold:g}{vg}")
         else:
             result.notes.append(f"no {town}/iou_*_valthr metrics (runs evaluated before threshold selection): no val-selected IoU table")
         step("tables")
@@ -202,7 +203,7 @@ def build_report(
         seg = eff = None
         if len(pf):
             pf = pf[pf["town"] == town] if "town" in pf.columns and (pf["town"] == town).any() else pf
-            result.route, result.frame = _pick_frame(pf, route, frame, town)
+            result.route, result.frame, result.frame_reason = pick_frame(pf, route, frame, town, data)
             _write_table(result, "frame", T.frame_table(pf, result.route, result.frame), f"IoU per channel on {town} route {result.route:02d}, frame {result.frame}")
             seg = T.segment_table(pf)
             _write_table(result, "segments", seg, f"IoU per segment type on {town}", tex=False)
@@ -225,12 +226,18 @@ def build_report(
         if loaded:
             inf = run_inference(loaded, data, town, result.route, result.frame)
             title = f"{town} route {result.route:02d}, frame {result.frame}"
-            _save_fig(result, "inference_grid.png", F.inference_grid(inf["images"], inf["cameras"], inf["trajectory"], inf["gt"], inf["preds"], inf["ious"], title,
-                                                                     channels=inf["channels"], pred_channels=inf["pred_channels"]))
-            params, fps = measure_speed(loaded, data, town, result.route, speed_frames)
-            eff = T.efficiency_table(iou, params, fps)
-            _write_table(result, "efficiency", eff, f"Parameters and frames/s at batch 1 beside mean IoU on {town}", digits={"Params (M)": 2, "Frames/s": 1}, tex=False)
+            _save_fig(result, "inference_grid.png", F.inference_grid(
+                inf["images"], inf["cameras"], inf["trajectory"], inf["gt"], inf["preds"], inf["ious"], title, channels=inf["channels"],
+                pred_channels=inf["pred_channels"], blind_preds=inf["blind_preds"], blind_ious=inf["blind_ious"], blind_images=inf["blind_images"]))
+            speed = measure_speed(loaded, data, town, result.route, speed_frames)
+            result.timing = speed.describe(_device())
+            eff = T.efficiency_table(iou, speed.params, speed.fps, speed.architecture)
+            for key, value in (("batch", speed.batch), ("threads", speed.threads), ("rounds", speed.rounds), ("frames", speed.frames)):
+                eff[f"timing {key}"] = value  # in the CSV; shown in the note
+            _write_table(result, "efficiency", eff, f"Parameters and frames/s at batch 1 beside mean IoU on {town}", digits={"Params (M)": 2, "Frames/s": 1},
+                         tex=False, note=f"Frames/s timed at {result.timing}.")
             result.tables["inference_iou"] = pd.DataFrame(inf["ious"]).T
+            result.tables["inference_blind_iou"] = pd.DataFrame(inf["blind_ious"]).T
         step("models")
 
         # --- figures from per-frame IoU
@@ -239,17 +246,19 @@ def build_report(
             path = route_path(data, town, result.route)
             if path is not None:
                 rpf = rpf.merge(path[["frame", "s_m"]], on="frame", how="left")
-            route_models = list(models) if models else default_route_models(iou)
+            route_models = list(models) if models else default_route_models(iou, families)
             _save_fig(result, "route_iou.png", F.route_iou(rpf, route_models, town_map(town, data, path, result.notes) if data is not None else None, path, f"{town} route {result.route:02d}: {' vs '.join(route_models)}"))
             _save_fig(result, "segment_iou.png", F.segment_bars(seg))
         if eff is not None:
             import torch
 
-            _save_fig(result, "speed_accuracy.png", F.speed_accuracy(eff, device=f"cpu, {torch.get_num_threads()} threads"))
+            n = torch.get_num_threads()
+            _save_fig(result, "speed_accuracy.png", F.speed_accuracy(eff, device=f"{_device()}, {n} thread{'s' if n != 1 else ''}", families=families))
         step("figures")
 
         # --- summary, json, report.md
-        result.summary = summary_text(town, iou, seg, eff)
+        f0 = next((f.fixed.verdict for f in result.findings if f.id == "F0"), None)
+        result.summary = summary_text(town, iou, seg, eff, families, result.tables["iou"], f0)
         _write(result, "summary.md", result.summary)
         _write(result, "report.json", json.dumps(report_json(result, iou, eff, ci_note), indent=2, sort_keys=True, default=json_default) + "\n")
         _write(result, "report.md", report_md(result, ci_note))

@@ -13,6 +13,7 @@ import pandas as pd
 from bevbench.report import findings as FD
 from bevbench.report import reference
 from bevbench.report import tables as T
+from bevbench.report import vision as V
 from bevbench.report.result import ReportResult
 from bevbench.report.robustness import report_section
 
@@ -32,6 +33,11 @@ def nan_to_none(v: Any) -> Any:
     return None if isinstance(v, float) and math.isnan(v) else v
 
 
+def _value(v: Any) -> Any:
+    """A table cell for JSON: text as it is, a number as a float (None for NaN)."""
+    return v if isinstance(v, str) else nan_to_none(float(v))
+
+
 def report_json(result: ReportResult, iou: pd.DataFrame, eff: pd.DataFrame | None, ci_note: str) -> dict[str, Any]:
     return {
         "sweep": result.sweep.parent_id,
@@ -41,7 +47,12 @@ def report_json(result: ReportResult, iou: pd.DataFrame, eff: pd.DataFrame | Non
         "frame": result.frame,
         "ci": ci_note,
         "iou": {m: {k: nan_to_none(float(v)) for k, v in row.items()} for m, row in iou.iterrows()},
-        "efficiency": None if eff is None else {m: {k: nan_to_none(float(v)) for k, v in row.items()} for m, row in eff.iterrows()},
+        "efficiency": None if eff is None else {m: {k: _value(v) for k, v in row.items()} for m, row in eff.iterrows()},
+        "timing": result.timing or None,
+        "vision": V.gains_json(result.tables["iou"]) if "iou" in result.tables else None,
+        "vision_valthr": V.gains_json(result.tables["iou_valthr"]) if "iou_valthr" in result.tables else None,
+        "weights": _weights(result.tables.get("iou")),
+        "frame_reason": result.frame_reason or None,
         "fixed_threshold": result.fixed_threshold,
         "iou_valthr": _numbers(result.tables.get("iou_valthr")),
         "reference": _reference_json(result.town, iou),
@@ -51,11 +62,19 @@ def report_json(result: ReportResult, iou: pd.DataFrame, eff: pd.DataFrame | Non
     }
 
 
-def _numbers(table: pd.DataFrame | None) -> dict[str, dict[str, float | None]] | None:
+def _numbers(table: pd.DataFrame | None) -> dict[str, dict[str, float | str | None]] | None:
     if table is None:
         return None
     cols = [c for c in table.columns if c != reference.SOURCE_COLUMN]
-    return {m: {k: nan_to_none(float(row[k])) for k in cols} for m, row in table.iterrows()}
+    return {m: {k: _value(row[k]) for k in cols} for m, row in table.iterrows()}
+
+
+def _weights(table: pd.DataFrame | None) -> dict[str, str] | None:
+    """label -> the weights its runs started from (the ``Weights`` column of our rows)."""
+    if table is None or "Weights" not in table.columns:
+        return None
+    ours = table[table[reference.SOURCE_COLUMN] != "study"] if reference.SOURCE_COLUMN in table.columns else table
+    return {str(m): str(w) for m, w in ours["Weights"].items()}
 
 
 def _reference_json(town: str, iou: pd.DataFrame) -> dict[str, Any] | None:
@@ -87,7 +106,8 @@ def report_md(result: ReportResult, ci_note: str) -> str:
            "the study's for the same model (blank where the study has no such model). " if t in reference.TABLES else
            f"The study reports no values for {t}. ")
         + _extra_channels_note(result.tables["iou"])
-        + "Also as [LaTeX](iou.tex) and [CSV](iou.csv).",
+        + _VISION_NOTE
+        + "Also as [LaTeX](iou.tex) and [CSV](iou.csv) (with the blind IoU per channel).",
         "",
         T.to_markdown(result.tables["iou"]),
     ]
@@ -116,13 +136,18 @@ def report_md(result: ReportResult, ci_note: str) -> str:
         parts += [
             f"## One frame: route {result.route:02d}, frame {result.frame}",
             "",
-            "Per-frame IoU from the evaluation (like the paper's Table 1); empty cells are channels absent from both "
+            (f"The frame: {result.frame_reason} (`--route` / `--frame` choose another). " if result.frame_reason else "")
+            + "Per-frame IoU from the evaluation (like the paper's Table 1); empty cells are channels absent from both "
             "target and prediction. [LaTeX](frame.tex), [CSV](frame.csv).",
             "",
             T.to_markdown(result.tables["frame"]),
         ]
     if "inference_grid.png" in names:
-        parts += ["### Inputs, ground truth and predictions", "", "![inference grid](inference_grid.png)", ""]
+        parts += ["### Inputs, ground truth and predictions", "",
+                  "Each model's prediction on the frame (middle row) and, below it, its prediction on the blind input: every camera "
+                  "image replaced by the mean image of the model's normalisation (shown in the first panel, from the model's own "
+                  "mean and std), the route raster kept; gain = IoU minus blind IoU on this frame.", "",
+                  "![inference grid](inference_grid.png)", ""]
     if "loss_curves.png" in names:
         parts += ["## Training", "", "![loss curves](loss_curves.png)", ""]
     if "route_iou.png" in names:
@@ -150,7 +175,8 @@ def report_md(result: ReportResult, ci_note: str) -> str:
         parts += [
             "## Size and speed",
             "",
-            "Frames/s measured by the report at batch 1 on this machine (model forward only, median of a few frames).",
+            f"Frames/s measured by the report on this machine: {result.timing or 'batch 1'}. Children of one architecture "
+            "(`Architecture`) share one measurement, so a difference between them is never timing noise.",
             "",
             T.to_markdown(result.tables["efficiency"], digits={"Params (M)": 2, "Frames/s": 1}),
         ]
@@ -160,6 +186,11 @@ def report_md(result: ReportResult, ci_note: str) -> str:
     if result.notes:
         parts += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
     return "\n".join(parts) + "\n"
+
+
+_VISION_NOTE = ("`<channel> vision gain` is the IoU minus the IoU of the blind pass (every camera image the mean image of the "
+                "model's normalisation, the route raster kept; blank for runs evaluated before it): near 0 the model draws its BEV "
+                "from the route raster, not from its cameras (F0). `Weights`: the backbone and the weights it started from. ")
 
 
 def _extra_channels_note(iou: pd.DataFrame) -> str:
@@ -185,7 +216,8 @@ def findings_markdown(findings: list[FD.Finding], fixed_threshold: float = 0.5) 
     lines = [
         "## Findings",
         "",
-        "The study's claims checked on this sweep. A comparison holds or fails on the means; where a model has "
+        "F0, whether the models use their cameras, then the study's claims F1-F7 about its two architectures, checked on "
+        "this sweep. A comparison holds or fails on the means; where a model has "
         "several seeds and the two 95% intervals overlap it is *overlap*. A finding is reproduced when every "
         "comparison holds, not reproduced when one fails, inconclusive when none fails but some overlap; "
         "`–` where the sweep lacks the numbers. \"The study\" is the same check on the study's own tables. "

@@ -8,6 +8,7 @@ models (:func:`model_color`).
 from __future__ import annotations
 
 import io
+import zlib
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -16,8 +17,10 @@ import numpy as np
 import pandas as pd
 from matplotlib.patches import Patch
 
+from bevbench.config import GRIDS
 from bevbench.data.format import SEGMENTS, atomic_write_bytes
-from bevbench.report.tables import EXTRA_IOU_COLUMNS, IOU_COLUMNS, MODEL_ORDER, iou_columns
+from bevbench.models import registry
+from bevbench.report.tables import EXTRA_IOU_COLUMNS, IOU_COLUMNS, iou_columns, label_model, order_models, run_name
 
 #: RGB in [0,1] of each BEV channel in composites (road, lane, route, then the optional vehicle, pedestrian),
 #: drawn in that order (later on top).
@@ -29,14 +32,27 @@ STUDY_CHANNELS = ("road", "lane", "route")
 #: Segment type colours, used on the route IoU plot and the town map alike.
 SEGMENT_COLORS = {"straight": "#4C72B0", "turn": "#DD8452", "junction": "#55A868"}
 _MODEL_PALETTE = plt.get_cmap("tab10").colors
+_OTHER_PALETTE = plt.get_cmap("tab20b").colors
+_FAMILY_PALETTE = plt.get_cmap("Dark2").colors
+#: Labels with a fixed colour of :data:`_MODEL_PALETTE`: the run names of every named grid (the study's six first).
+GRID_LABELS = tuple(dict.fromkeys(run_name(e) for grid in GRIDS.values() for e in grid))
 
 plt.rcParams.update({"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 10})
 
 
 def model_color(label: str) -> tuple[float, float, float]:
-    """Fixed colour of a model label (paper models get the first six tab10 colours)."""
-    idx = MODEL_ORDER.index(label) if label in MODEL_ORDER else len(MODEL_ORDER) + (sum(map(ord, label)) % 4)
-    return _MODEL_PALETTE[idx % len(_MODEL_PALETTE)]
+    """Fixed colour of a model label: the grids' run names (:data:`GRID_LABELS`; the study's six first) get tab10's
+    colours in order, any other label one of tab20b's by a hash of its name (the same in every figure and report)."""
+    if label in GRID_LABELS:
+        return _MODEL_PALETTE[GRID_LABELS.index(label) % len(_MODEL_PALETTE)]
+    return _OTHER_PALETTE[zlib.crc32(label.encode()) % len(_OTHER_PALETTE)]
+
+
+def family_color(model: str) -> tuple[float, float, float]:
+    """Fixed colour of a model name (``cvt``, ``unet``, ``lift``, ...): by its registration order."""
+    names = registry.names()
+    idx = names.index(model) if model in names else len(names) + zlib.crc32(model.encode()) % 4
+    return _FAMILY_PALETTE[idx % len(_FAMILY_PALETTE)]
 
 
 def save_png(fig, path: str | Path, dpi: int = 120) -> Path:
@@ -84,20 +100,30 @@ def inference_grid(
     title: str = "",
     channels: Sequence[str] | None = None,
     pred_channels: Mapping[str, Sequence[str]] | None = None,
+    blind_preds: Mapping[str, np.ndarray] | None = None,
+    blind_ious: Mapping[str, Mapping[str, float]] | None = None,
+    blind_images: Mapping[str, np.ndarray] | None = None,
 ):
-    """Paper Figures 5/6: the inputs (camera images, trajectory raster) above ground truth and each prediction.
+    """Paper Figures 5/6: the inputs (camera images, trajectory raster) above ground truth and each prediction, and
+    below each prediction the same model's blind prediction (every camera image its normalisation's mean image, the
+    route raster kept) when ``blind_preds`` is given.
 
     ``images``: RGB uint8 [H,W,3] per camera; ``trajectory`` {0,1} [h,w]; ``gt`` {0,1} [C,h,w] of ``channels``
     (default road, lane, route; vehicle / pedestrian get their own colours); ``preds`` label -> {0,1} [C',h,w]
     of ``pred_channels[label]`` (default ``channels``); ``ious`` label -> {"Road": x, "Trajectory": y, "Lane": z,
-    ...} shown under each prediction. BEV panels are forward-up with the ego marked.
+    ...} shown under each prediction; ``blind_preds`` / ``blind_ious`` the same for the blind input, the IoU shown
+    with the vision gain on this frame (IoU minus blind IoU); ``blind_images`` label -> the blind camera image the
+    model saw, RGB uint8 [H,W,3] (its mean image), drawn under the ground truth. BEV panels are forward-up.
     """
+    blind = bool(blind_preds)
     n_bev = 1 + len(preds)
     width = max(2.6 * n_bev, 3.2 * (len(images) + 1))
     top_h = width / (len(images) * 16 / 9 + 1) + 0.7  # camera row: panels of 16:9 and a square trajectory
     bottom_h = width / n_bev + 1.6  # square BEV panels + titles, IoU labels and the legend
-    fig = plt.figure(figsize=(width, top_h + bottom_h), layout="constrained")
-    top, bottom = fig.subfigures(2, 1, height_ratios=[top_h, bottom_h])
+    heights = [top_h, bottom_h] + ([bottom_h] if blind else [])  # inputs, BEV with cameras, BEV blind
+    fig = plt.figure(figsize=(width, sum(heights)), layout="constrained")
+    subs = fig.subfigures(len(heights), 1, height_ratios=heights)
+    top, bottom = subs[0], subs[1]
     axes = top.subplots(1, len(images) + 1, gridspec_kw={"width_ratios": [16 / 9] * len(images) + [1.0]})
     for ax, img, name in zip(axes, images, camera_names):
         ax.imshow(img)
@@ -109,24 +135,60 @@ def inference_grid(
     axes[-1].set_yticks([])
     top.suptitle("Inputs", fontsize=12, fontweight="bold")
 
-    baxes = np.atleast_1d(bottom.subplots(1, n_bev))
-    h, w = np.asarray(gt).shape[1:]
     pred_channels = pred_channels or {}
     panels = [("ground truth", gt, None, channels)]
     panels += [(label, p, (ious or {}).get(label), pred_channels.get(label, channels)) for label, p in preds.items()]
-    for ax, (name, bev, iou, names) in zip(baxes, panels):
-        ax.imshow(bev_composite(bev, names), interpolation="nearest")
-        ax.set_title(name, fontweight="bold" if name == "ground truth" else None)
-        if iou:
-            ax.set_xlabel("\n".join(f"{k} IoU {v:.2f}" for k, v in iou.items()), fontsize=10)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    legend = _channel_legend(channels)
-    bottom.legend(handles=legend, loc="outside lower center", ncols=len(legend), frameon=False)  # below the IoU captions
+    _bev_row(np.atleast_1d(bottom.subplots(1, n_bev)), panels)
     bottom.suptitle("BEV (forward up): ground truth and predictions", fontsize=12, fontweight="bold")
+    legend = _channel_legend(channels)
+    last = bottom
+    if blind:
+        last = subs[2]
+        baxes = np.atleast_1d(last.subplots(1, n_bev))
+        _blind_input(baxes[0], blind_images or {})
+        rows = []
+        for label in preds:
+            bi, real = (blind_ious or {}).get(label) or {}, (ious or {}).get(label) or {}
+            text = {k: f"{v:.2f} (gain {round(real[k] - v, 2) + 0.0:+.2f})" if k in real else f"{v:.2f}" for k, v in bi.items()}  # no -0.00
+            rows.append((f"{label}, blind", blind_preds.get(label, np.zeros_like(preds[label])), text, pred_channels.get(label, channels)))
+        _bev_row(baxes[1:], rows)
+        last.suptitle("Blind: every camera image the weights' mean image, the route raster kept (gain = IoU minus blind IoU)",
+                      fontsize=12, fontweight="bold")
+    last.legend(handles=legend, loc="outside lower center", ncols=len(legend), frameon=False)  # below the IoU captions
     if title:
         fig.suptitle(title, fontsize=13)
     return fig
+
+
+def _bev_row(axes, panels) -> None:
+    """BEV composites in ``axes``: (title, bev [C,h,w], {heading: IoU or text} or None, channel names) each."""
+    for ax, (name, bev, iou, names) in zip(axes, panels):
+        ax.imshow(bev_composite(bev, names), interpolation="nearest")
+        ax.set_title(name, fontweight="bold" if name == "ground truth" else None)
+        if iou:
+            ax.set_xlabel("\n".join(f"{k} IoU {v:.2f}" if not isinstance(v, str) else f"{k} IoU {v}" for k, v in iou.items()), fontsize=10)
+        ax.set_xticks([])
+        ax.set_yticks([])
+
+
+def _blind_input(ax, images: Mapping[str, np.ndarray]) -> None:
+    """The blind camera input: each distinct mean image of the models' normalisations as a band, named by the models."""
+    distinct: dict[bytes, tuple[np.ndarray, list[str]]] = {}
+    for label, img in images.items():
+        distinct.setdefault(np.asarray(img).tobytes(), (np.asarray(img), []))[1].append(label)
+    if not distinct:
+        ax.set_axis_off()
+        return
+    bands = [np.broadcast_to(img[img.shape[0] // 2, img.shape[1] // 2], (16, 28, 3)) for img, _ in distinct.values()]
+    ax.imshow(np.concatenate(bands, axis=0), interpolation="nearest", aspect="auto")
+    if len(distinct) > 1:
+        for i, (_, labels) in enumerate(distinct.values()):
+            ax.text(14, 16 * i + 8, "\n".join(labels), ha="center", va="center", fontsize=7)
+    rgb = ", ".join(f"({', '.join(str(int(v)) for v in img[0, 0])})" for img, _ in distinct.values())
+    ax.set_title("blind camera input")
+    ax.set_xlabel(f"every camera: the mean image\nRGB {rgb}", fontsize=10)
+    ax.set_xticks([])
+    ax.set_yticks([])
 
 
 def loss_curves(histories: Mapping[str, Mapping[str, pd.DataFrame]], losses: Mapping[str, str], min_epochs: int = 3):
@@ -312,18 +374,32 @@ def segment_bars(table: pd.DataFrame):
     return fig
 
 
-def speed_accuracy(table: pd.DataFrame, device: str = "cpu"):
-    """Measured frames/s at batch 1 (x) against mean IoU over the channels (y); marker area ~ parameters."""
+def speed_accuracy(table: pd.DataFrame, device: str = "cpu", families: Mapping[str, str] | None = None):
+    """Measured frames/s at batch 1 (x) against mean IoU over the channels (y): one marker per model label,
+    coloured by its model (``families``: label -> model name, default the label's first part), marker area ~
+    parameters."""
+    families = dict(families or {})
     fig, ax = plt.subplots(figsize=(7.5, 5.0), layout="constrained")
     params = table["Params (M)"].fillna(0).to_numpy(dtype=float)
     size = 60 + 340 * params / max(params.max(), 1e-9)
-    for (label, row), s in zip(table.iterrows(), size):
-        ax.scatter(row["Frames/s"], row["Mean IoU"], s=s, color=model_color(label), alpha=0.85, edgecolor="black", label=f"{label} ({row['Params (M)']:.1f} M)")
-        ax.annotate(label, (row["Frames/s"], row["Mean IoU"]), textcoords="offset points", xytext=(8, 6), fontsize=9)
-    ax.set_xlabel(f"frames/s at batch 1 ({device}, measured)")
+    shared: dict[float, int] = {}  # children of one architecture share its frames/s: stack their names
+    order = np.argsort(-table["Mean IoU"].fillna(-1).to_numpy(), kind="stable")  # stacked names top-down like their markers
+    for (label, row), s in zip(table.iloc[order].iterrows(), size[order]):
+        ax.scatter(row["Frames/s"], row["Mean IoU"], s=s, color=family_color(families.get(label, label_model(label))), alpha=0.85,
+                   edgecolor="black")
+        k = shared[row["Frames/s"]] = shared.get(row["Frames/s"], -1) + 1
+        ax.annotate(label, (row["Frames/s"], row["Mean IoU"]), textcoords="offset points", xytext=(10, 6 - 12 * k), fontsize=9)
+    shown = list(dict.fromkeys(families.get(m, label_model(m)) for m in table.index))
+    handles = []
+    for model in shown:
+        rows = table[[families.get(m, label_model(m)) == model for m in table.index]]
+        p = rows["Params (M)"].dropna()
+        text = f"{model} ({p.min():.1f} M)" if len(p) and p.min() == p.max() else f"{model} ({p.min():.1f}-{p.max():.1f} M)" if len(p) else model
+        handles.append(plt.Line2D([], [], ls="", marker="o", ms=10, color=family_color(model), mec="black", label=text))
+    ax.set_xlabel(f"frames/s at batch 1 ({device}, measured once per architecture)")
     ax.set_ylabel("mean IoU (road, trajectory, lane)")
     ax.grid(alpha=0.3)
-    ax.legend(title="model (parameters)", loc="best", fontsize=9)
+    ax.legend(handles=handles, title="model (parameters)", loc="best", fontsize=9)
     ax.set_title("Speed against accuracy (marker area ~ parameters)")
     return fig
 
@@ -338,7 +414,7 @@ def iou_threshold(curves: pd.DataFrame, selected: pd.DataFrame, fixed: float = 0
     """
     headings = iou_columns(curves, "{key}")
     fig, axes = plt.subplots(1, len(headings), figsize=(16 * len(headings) / 3, 4.8), sharey=True, layout="constrained")
-    labels = [m for m in MODEL_ORDER if m in set(curves["label"])] + sorted(set(curves["label"]) - set(MODEL_ORDER))
+    labels = order_models(curves["label"])
     for ax, (heading, key) in zip(axes, headings.items()):
         for label in labels:
             sub = curves[curves["label"] == label].sort_values("threshold")

@@ -26,3 +26,5 @@ class ReportResult:
     frame: int | None = None
     findings: list[Finding] = field(default_factory=list)
     fixed_threshold: float = 0.5
+    frame_reason: str = ""  # how the frame was chosen (bevbench.report.frames.pick_frame)
+    timing: str = ""  # how frames/s were timed (bevbench.report.inference.Speed.describe)

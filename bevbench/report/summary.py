@@ -1,15 +1,30 @@
-"""The report's written summary: a few bullet points on who wins where, generated from the tables."""
+"""The report's written summary: a few bullet points on who wins where, generated from the tables.
+
+A model's *family* is its model name (``model.name``, the run's tag ``model``: ``cvt``, ``unet``, ``lift`` or any
+registered model), given as ``families`` (label -> model name); without it, the label's first part.
+"""
 from __future__ import annotations
+
+from typing import Mapping
 
 import numpy as np
 import pandas as pd
 
 from bevbench.data import format as fmt
+from bevbench.models import registry
 from bevbench.report import tables as T
 
 
-def family(label: str) -> str:
-    return label.split("-", 1)[0]
+def family(label: str, families: Mapping[str, str] | None = None) -> str:
+    """The model name of ``label``: ``families[label]`` where given, else the label's first part."""
+    return str((families or {}).get(label) or T.label_model(label))
+
+
+def family_order(labels, families: Mapping[str, str] | None = None) -> list[str]:
+    """The model names of ``labels``, registered ones in registration order, then the others alphabetically."""
+    present = {family(m, families) for m in labels}
+    names = registry.names()
+    return [n for n in names if n in present] + sorted(present - set(names))
 
 
 def separable(table: pd.DataFrame, a: str, b: str, col: str) -> str:
@@ -22,8 +37,12 @@ def separable(table: pd.DataFrame, a: str, b: str, col: str) -> str:
     return " (95% CIs overlap)" if lo_a <= hi_b and lo_b <= hi_a else ""
 
 
-def summary_text(town: str, iou: pd.DataFrame, seg: pd.DataFrame | None, eff: pd.DataFrame | None) -> str:
-    """A few Markdown bullet points on who wins where, generated from the tables (no hand-written claims)."""
+def summary_text(town: str, iou: pd.DataFrame, seg: pd.DataFrame | None, eff: pd.DataFrame | None,
+                 families: Mapping[str, str] | None = None, vision: pd.DataFrame | None = None, f0: str | None = None) -> str:
+    """A few Markdown bullet points on who wins where, generated from the tables (no hand-written claims).
+
+    ``vision``: the displayed IoU table with its ``Road vision gain`` column (:func:`bevbench.report.vision.with_vision`);
+    ``f0``: finding F0's verdict at the fixed threshold."""
     lines = [f"Summary on {town} ({len(iou)} models):", ""]
     heads = list(T.IOU_COLUMNS)
     iou = iou.copy()
@@ -40,15 +59,19 @@ def summary_text(town: str, iou: pd.DataFrame, seg: pd.DataFrame | None, eff: pd
     mean = iou["Mean"].dropna().sort_values(ascending=False)
     if len(mean):
         lines.append(f"- **Overall** (mean of the three channels): {mean.index[0]} ({mean.iloc[0]:.3f}); worst {mean.index[-1]} ({mean.iloc[-1]:.3f}).")
-    fams = {f: iou[[family(m) == f for m in iou.index]] for f in ("cvt", "unet")}
-    if all(len(v) for v in fams.values()):
+    order = family_order(iou.index, families)
+    if len(order) > 1:
         parts = []
         for col in heads:
-            c, u = fams["cvt"][col].max(), fams["unet"][col].max()
-            if np.isfinite(c) and np.isfinite(u):
-                parts.append(f"{col} {'CVT' if c > u else 'UNet' if u > c else 'tie'} (CVT {c:.3f}, UNet {u:.3f})")
+            best = {f: iou.loc[[family(m, families) == f for m in iou.index], col].max() for f in order}
+            best = {f: v for f, v in best.items() if np.isfinite(v)}
+            if len(best) > 1:
+                top = max(best.values())
+                win = [f for f, v in best.items() if v == top]
+                parts.append(f"{col} {win[0] if len(win) == 1 else 'tie'} (" + ", ".join(f"{f} {v:.3f}" for f, v in best.items()) + ")")
         if parts:
-            lines.append("- **CVT vs UNet** (best of each family): " + "; ".join(parts) + ".")
+            lines.append(f"- **{' vs '.join(order)}** (best run of each model): " + "; ".join(parts) + ".")
+    lines += _vision_lines(vision, f0)
     for a, b, what in (("3cam", "4cam", "cameras"), ("focal", "l1", "loss")):
         pairs = []
         for m in iou.index:
@@ -76,17 +99,42 @@ def summary_text(town: str, iou: pd.DataFrame, seg: pd.DataFrame | None, eff: pd
             s, v = min(hard, key=lambda x: x[1])
             lines.append(f"- The hardest segment type for all models on average is **{s}** (mean IoU {v:.3f}).")
     if eff is not None and eff["Frames/s"].notna().any():
-        fast = eff["Frames/s"].idxmax()
-        lines.append(
-            f"- **Speed**: fastest {fast} ({eff.at[fast, 'Frames/s']:.1f} frames/s at batch 1, {eff.at[fast, 'Params (M)']:.2f} M parameters); "
-            f"slowest {eff['Frames/s'].idxmin()} ({eff['Frames/s'].min():.1f} frames/s)."
-        )
+        fps = eff["Frames/s"].dropna()
+        fast = fps.idxmax()
+        if fps.max() == fps.min():
+            lines.append(f"- **Speed**: {fps.max():.1f} frames/s at batch 1 for all {len(fps)} models (one architecture timed).")
+        else:
+            faster = ", ".join(m for m in fps.index if fps[m] == fps.max())
+            slower = ", ".join(m for m in fps.index if fps[m] == fps.min())
+            lines.append(
+                f"- **Speed**: fastest {faster} ({fps.max():.1f} frames/s at batch 1, {eff.at[fast, 'Params (M)']:.2f} M parameters); "
+                f"slowest {slower} ({fps.min():.1f} frames/s); children of one architecture share its measurement."
+            )
     return "\n".join(lines) + "\n"
 
 
-def default_route_models(iou: pd.DataFrame) -> list[str]:
-    """Best CVT and best UNet by mean IoU (or the two best models when a family is missing)."""
+def _vision_lines(vision: pd.DataFrame | None, f0: str | None) -> list[str]:
+    """The vision bullet: road vision gains, best and lowest, and F0's verdict; [] without blind numbers."""
+    col = "Road vision gain"
+    if vision is None or col not in vision.columns:
+        return []
+    ours = vision[vision["source"] != "study"] if "source" in vision.columns else vision
+    g = pd.to_numeric(ours[col], errors="coerce").dropna().sort_values(ascending=False)
+    if g.empty:
+        return ["- **Vision**: no blind numbers (runs evaluated before the blind baseline): whether the models use their cameras "
+                "is not checked (F0)."]
+    from bevbench.report.vision import VISION_MARGIN
+
+    seeing = int((g >= VISION_MARGIN).sum())
+    text = (f"- **Vision** (road IoU minus the blind road IoU, every camera its mean image): best {g.index[0]} ({g.iloc[0]:+.3f}), "
+            f"lowest {g.index[-1]} ({g.iloc[-1]:+.3f}); {seeing} of {len(g)} models gain at least {VISION_MARGIN:g}")
+    return [text + (f" (F0: {f0})." if f0 else ".")]
+
+
+def default_route_models(iou: pd.DataFrame, families: Mapping[str, str] | None = None) -> list[str]:
+    """The best run (mean IoU) of each model (``cvt``, ``unet``, ...: one line each in the route figure), or the two
+    best runs when the sweep has one model only."""
     mean = iou[list(T.IOU_COLUMNS)].mean(axis=1).dropna().sort_values(ascending=False)
-    picks = [next((m for m in mean.index if family(m) == f), None) for f in ("cvt", "unet")]
+    picks = [next((m for m in mean.index if family(m, families) == f), None) for f in family_order(mean.index, families)]
     picks = [p for p in picks if p]
-    return picks if len(picks) == 2 else list(mean.index[:2])
+    return picks if len(picks) >= 2 else list(mean.index[:2])
