@@ -217,18 +217,28 @@ def test_build_report_on_fake_sweep(fake, tiny_models, tmp_path):
         assert iou.at[label, "Road Δ"] == pytest.approx(np.mean(vals) - REF.IOU["Town02"][label]["road"])
         assert iou.at[f"{label} (study)", "Trajectory"] == REF.IOU["Town02"][label]["route"]
     md = (out / "iou.md").read_text().splitlines()
-    assert md[0] == "| Model | Road | Trajectory | Lane | Road Δ | Trajectory Δ | Lane Δ |"
+    gains = "Road vision gain | Trajectory vision gain | Lane vision gain"
+    assert md[0] == f"| Model | Road | Trajectory | Lane | Road Δ | Trajectory Δ | Lane Δ | {gains} | Weights |"
     assert len(md) == 2 + 12 and "±" in md[2] and md[3].startswith("| *cvt-focal-3cam (study)* | 0.898 | 0.779 | 0.297 |")
     assert "**" in md[-2] and "**" not in md[-1]  # unet-l1-4cam best of ours; the study's rows never bold
-    assert md[2].endswith("| -0.393 | -0.374 | +0.108 |")  # 0.505 - 0.8981, 0.405 - 0.7787, 0.405 - 0.2970
+    # 0.505 - 0.8981, 0.405 - 0.7787, 0.405 - 0.2970; an old sweep: no blind numbers (blank gains), weights from the config
+    assert md[2].endswith("| -0.393 | -0.374 | +0.108 |  |  |  | backbone random init (not logged) |")
+    assert md[3].endswith(f"|  |  |  | {REF.STUDY_WEIGHTS} |")
+    assert csv["Road blind"].isna().all() and csv["Road vision gain"].isna().all()
     tex = (out / "iou.tex").read_text()
-    assert r"\textit{cvt-l1-4cam (study)} & 0.914 & 0.781 & 0.316 &  &  &  \\" in tex and r"Road $\Delta$" in tex and "Table 3" in tex
+    assert r"\textit{cvt-l1-4cam (study)} & 0.914 & 0.781 & 0.316 &  &  &  &  &  &  & " + REF.STUDY_WEIGHTS + r" \\" in tex
+    assert r"Road $\Delta$" in tex and "Table 3" in tex and r"95\% CI" in tex
     # Table 1 for route 1 frame 3: route IoU from the per-frame parquet (0.2 + 0.1 i)
     frame = pd.read_csv(out / "frame.csv").set_index("model")
     assert frame.at["cvt-l1-3cam", "Trajectory"] == pytest.approx(0.3)
     assert (res.route, res.frame) == (1, 3)
     eff = pd.read_csv(out / "efficiency.csv").set_index("model")
     assert (eff["Frames/s"] > 0).all() and eff.at["cvt-focal-3cam", "Params (M)"] * 1e6 == pytest.approx(sum(p.numel() for p in TinyNet(3).parameters()))
+    # timed once per architecture (model, cameras, model section; not the loss): the two losses share one figure
+    assert eff.at["cvt-focal-3cam", "Frames/s"] == eff.at["cvt-l1-3cam", "Frames/s"] and eff.at["cvt-l1-3cam", "Architecture"] == "cvt, 3 cameras"
+    assert eff["Architecture"].nunique() == 3 and (eff["timing rounds"] >= 5).all() and (eff["timing batch"] == 1).all()
+    effmd = (out / "efficiency.md").read_text()
+    assert "| Architecture |" in effmd and "best of 5 timed rounds of 2 frames" in effmd and "timing" not in effmd.splitlines()[0]
     report = (out / "report.md").read_text()
     for png in ("inference_grid.png", "loss_curves.png", "route_iou.png", "segment_iou.png", "speed_accuracy.png"):
         assert f"]({png})" in report
@@ -238,14 +248,16 @@ def test_build_report_on_fake_sweep(fake, tiny_models, tmp_path):
     assert js["reference"]["table"] == "Table 3" and js["reference"]["delta"]["cvt-l1-4cam"]["Lane"] == pytest.approx(iou.at["cvt-l1-4cam", "Lane Δ"])
     # the findings: two seeds 0.01 apart, models 0.05 apart: CIs overlap between neighbours
     verdicts = {f["id"]: f["fixed"]["verdict"] for f in js["findings"]}
-    assert list(verdicts) == [f"F{i}" for i in range(1, 8)]
+    assert list(verdicts) == [f"F{i}" for i in range(0, 8)]
+    assert verdicts["F0"] == "not checked" and "F0: not checked" not in res.summary  # no blind numbers in an old sweep
+    assert "no blind numbers" in res.summary and any("blind" in n for n in res.notes)
     assert verdicts["F1"] == "not reproduced"  # unet-l1-4cam is best everywhere, several CVTs clearly below
     assert verdicts["F2"] == "inconclusive"  # best UNet 0.655 vs best CVT 0.555, intervals ± 0.064
     assert verdicts["F4"] == "not reproduced"  # UNet's val loss is lower than CVT's here
     assert all(f["valthr"] is None for f in js["findings"])
     # runs evaluated before threshold selection: no val-selected table or curves, and the scorecard says so
     assert "iou_valthr.md" not in names and "iou_threshold.png" not in names
-    assert "## Findings" in report and report.count("thresholds absent") == 8
+    assert "## Findings" in report and report.count("thresholds absent") == 9  # F0-F7 and the sentence
     assert any("_valthr" in n for n in res.notes) and any("iou_vs_threshold.csv" in n for n in res.notes)
     # logged onto the parent run
     arts = {a.path for a in fake["client"].list_artifacts(fake["parent"], "report/Town02")}
@@ -260,7 +272,8 @@ def test_build_report_without_dataset_still_writes_tables(fake, tmp_path):
     assert {"iou.md", "frame.md", "route_iou.png", "loss_curves.png"} <= names
     assert "inference_grid.png" not in names
     assert any("--data" in n for n in res.notes)
-    assert res.route == 0 and res.frame == FRAMES // 2
+    assert (res.route, res.frame) == (0, SEGS.index("junction"))  # no dataset: the middle junction frame of the lowest route
+    assert "junction" in res.frame_reason
 
 
 def test_user_errors(fake, tmp_path):

@@ -16,10 +16,11 @@ from bevbench.report.tables import MODEL_ORDER
 CH = ("road", "lane", "route")
 
 
-def sweep_runs(seeds=(0,), spread: float = 0.0, edit=None, valthr: dict | None = None) -> pd.DataFrame:
+def sweep_runs(seeds=(0,), spread: float = 0.0, edit=None, valthr: dict | None = None, blind: bool = True) -> pd.DataFrame:
     """One run per model and seed: the study's IoU (seed s shifted by ``d = spread * (s - mean seed)``), a final
     val/loss of UNet 3x CVT's and a train/loss 20% lower (shifted by d / 10), equal budgets. ``edit(row)`` changes a row in place;
-    ``valthr`` {column suffix-less metric: value} adds ``_valthr`` metrics (default: none)."""
+    ``valthr`` {column suffix-less metric: value} adds ``_valthr`` metrics (default: none); ``blind``: blind IoU
+    metrics 0.3 below the IoU (road; 0.1 for lane and route), at every threshold, so every model sees (F0)."""
     rows = []
     centre = float(np.mean(seeds))
     for label in MODEL_ORDER:
@@ -38,6 +39,11 @@ def sweep_runs(seeds=(0,), spread: float = 0.0, edit=None, valthr: dict | None =
                 for town in ("Town01", "Town02"):
                     for k in CH:
                         row[f"metrics.{town}/iou_{k}_valthr"] = valthr.get((label, town, k), row[f"metrics.{town}/iou_{k}"] + 0.01)
+            if blind:
+                for town in ("Town01", "Town02"):
+                    for k in CH:
+                        for sfx in ("", "_valthr") if valthr is not None else ("",):
+                            row[f"metrics.{town}/blind/iou_{k}{sfx}"] = row[f"metrics.{town}/iou_{k}{sfx}"] - (0.3 if k == "road" else 0.1)
             if edit:
                 edit(row)
             rows.append(row)
@@ -180,7 +186,8 @@ def test_valthr_verdicts_beside_the_fixed_ones():
 def test_markdown_and_json_name_the_numbers():
     card = FD.scorecard(sweep_runs(), segment_frames(), "Town02")
     md = findings_markdown(card)
-    assert md.startswith("## Findings") and md.count("thresholds absent") == 8  # 7 rows + the sentence
+    assert md.startswith("## Findings") and md.count("thresholds absent") == 9  # F0-F7 and the sentence
+    assert md.index("| F0 |") < md.index("| F1 |") and "cvt-l1-4cam (0.300) ≥ 0.05 (0.050): holds; IoU 0.914, blind 0.614" in md
     assert "unet-focal-4cam (0.300) > 1.5 × cvt-focal-4cam (0.150): holds; UNet +200% vs CVT (study +156%)" in md
     assert "L1 − focal -0.0047" in md
     assert "(all of them are in report.json)" in md and md.count("Town02 road: cvt-") < 16  # F1's 16 shortened
@@ -188,3 +195,56 @@ def test_markdown_and_json_name_the_numbers():
     f1 = next(f for f in js if f["id"] == "F1")
     assert len(f1["fixed"]["checks"]) == 16 and f1["valthr"] is None
     assert {c["outcome"] for c in f1["fixed"]["checks"]} == {FD.HOLDS}
+
+
+# ----------------------------------------------------------------------------------------------- F0: the models see
+def test_vision_finding_one_comparison_per_model():
+    card = {f.id: f for f in FD.scorecard(sweep_runs(), None, "Town02")}
+    f0 = card["F0"]
+    assert f0.fixed.verdict == FD.REPRODUCED and [c.a_name for c in f0.fixed.checks] == list(MODEL_ORDER)
+    assert all(c.a.mean == pytest.approx(0.3) and c.b.mean == 0.05 for c in f0.fixed.checks)
+    assert f0.valthr is None and f0.study.verdict == FD.NOT_CHECKED  # the study has no blind numbers
+    # one model that draws its road from the route raster: road IoU only 0.03 above its blind IoU
+    blind = _set("unet-l1-4cam", "metrics.Town02/blind/iou_road", IOU["Town02"]["unet-l1-4cam"]["road"] - 0.03)
+    out = {f.id: f for f in FD.scorecard(sweep_runs(edit=blind), None, "Town02")}["F0"].fixed
+    assert out.verdict == FD.NOT_REPRODUCED and [c.a_name for c in out.checks if c.outcome == FD.FAILS] == ["unet-l1-4cam"]
+    # the report's town decides: Town01 keeps every gain at 0.3
+    assert fixed(sweep_runs(edit=blind), None)["F0"] == FD.NOT_REPRODUCED
+    assert FD.verdicts(FD.scorecard(sweep_runs(edit=blind), None, "Town01"))["F0"]["fixed"] == FD.REPRODUCED
+
+
+def test_vision_finding_not_checked_without_blind_metrics_and_at_valthr():
+    card = {f.id: f for f in FD.scorecard(sweep_runs(blind=False), None, "Town02")}
+    assert card["F0"].fixed.verdict == FD.NOT_CHECKED and "blind" in card["F0"].fixed.notes[0]
+    assert card["F1"].fixed.verdict == FD.REPRODUCED  # the study's claims do not need them
+    # at the val-selected thresholds: the blind _valthr metrics decide (here one model's gain 0.04)
+    edit = _set("cvt-focal-3cam", "metrics.Town02/blind/iou_road_valthr", IOU["Town02"]["cvt-focal-3cam"]["road"] + 0.01 - 0.04)
+    v = verdicts(sweep_runs(valthr={}, edit=edit))["F0"]
+    assert v["fixed"] == FD.REPRODUCED and v["valthr"] == FD.NOT_REPRODUCED
+
+
+def test_vision_finding_with_seeds_is_inconclusive_near_the_margin():
+    """Per seed gains 0.03, 0.05, 0.07 for one model: mean 0.05 with an interval around the margin."""
+    def edit(row):
+        if row["label"] == "cvt-l1-4cam":
+            row["metrics.Town02/blind/iou_road"] = row["metrics.Town02/iou_road"] - (0.03 + 0.02 * row["seed"])
+    assert fixed(sweep_runs(seeds=(0, 1, 2), edit=edit))["F0"] == FD.INCONCLUSIVE
+
+
+def test_other_models_take_part_in_f0_only():
+    """A registered model beyond the study's two (lift) is one more F0 comparison and changes no study claim."""
+    runs = sweep_runs()
+    extra = []
+    for cams, road in ((3, 0.2), (4, 0.9)):  # lift 4cam far above 3cam: F7 would fail if lift were in it
+        row = {"run_id": f"lift-{cams}", "label": f"lift-focal-{cams}cam", "model": "lift", "loss": "focal", "cameras": cams, "seed": 0,
+               "params.train.max_steps": "250", "params.train.batch_size": "4"}
+        for town in ("Town01", "Town02"):
+            for k in CH:
+                row[f"metrics.{town}/iou_{k}"] = road
+                row[f"metrics.{town}/blind/iou_{k}"] = road - 0.01  # lift does not see
+        extra.append(row)
+    runs = pd.concat([runs, pd.DataFrame(extra)], ignore_index=True)
+    card = {f.id: f for f in FD.scorecard(runs, segment_frames(), "Town02")}
+    assert [c.a_name for c in card["F0"].fixed.checks][-2:] == ["lift-focal-3cam", "lift-focal-4cam"]
+    assert card["F0"].fixed.verdict == FD.NOT_REPRODUCED
+    assert {k: f.fixed.verdict for k, f in card.items() if k != "F0"} == {f"F{i}": FD.REPRODUCED for i in range(1, 8)}
