@@ -60,6 +60,28 @@ def features(resize: str) -> None:
         raise AssertionError("a closed encoder ran")
 
 
+def generic() -> None:
+    """Any network with the per-image contract (``backbone``, ``resize_images``, ``encode_images``), not only the CVT: its
+    backbone converted, its own resize kept in torch, the features torch's; the cache wraps it; detach restores it."""
+    from test_robustness_device import PerImageNet
+
+    cfg = resolve("smoke")
+    torch.manual_seed(0)
+    net = PerImageNet((cfg.bev.height, cfg.bev.width)).eval()
+    x = torch.rand(5, 3, *net.image_hw, generator=torch.Generator().manual_seed(4))
+    with torch.inference_mode():
+        ref = net.encode_images(x)  # list of [5,8,16,28]
+        assert apply_engine("per-image", net, "openvino", "32-true", 1) is None
+        assert isinstance(net.__dict__["encode_images"], OpenVinoEncoder)
+        got = net.encode_images(x)
+        assert [g.shape for g in got] == [r.shape for r in ref]
+        assert max((g - r).abs().max().item() for g, r in zip(got, ref)) <= 1e-5
+        fc = attach(net)
+        assert fc is not None and isinstance(fc.inner, OpenVinoEncoder)
+    detach(net)
+    assert "encode_images" not in net.__dict__
+
+
 def cache() -> None:
     """The feature cache wraps the OpenVINO encoder (same outputs, same hit counts); detach restores the net."""
     from synthetic_batch import synthetic_batch

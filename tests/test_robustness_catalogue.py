@@ -59,12 +59,26 @@ def test_camera_crash_blacks_only_that_camera():
     assert not torch.equal(b["images"][:, 1], black.expand(3, -1, -1, -1))  # the input batch is not modified
 
 
-def test_blind_reference_blacks_every_camera_and_nothing_else():
+def test_black_image_follows_the_models_normalisation():
+    lite = ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5))  # tf_efficientnet_lite*: RGB 0 is -1 after normalising
+    raw = {"images": torch.zeros(1, 1, 5, 7, 3, dtype=torch.uint8), "bev": torch.zeros(1, 3, 2, 2, dtype=torch.uint8),
+           "trajectory": torch.zeros(1, 1, 2, 2, dtype=torch.uint8)}
+    assert torch.allclose(ops.black_image(5, 7, norm=lite), finalize_batch(raw, lite)["images"][0, 0], atol=1e-6)
+    assert torch.equal(ops.black_image(5, 7, norm=lite), torch.full((3, 5, 7), -1.0))
+    out = ops.apply_instance(_batch(), CAMS, cat.Instance("camera-crash", 1, ("front",)), norm=lite)
+    assert torch.equal(out["images"][:, 1], torch.full_like(out["images"][:, 1], -1.0))
+
+
+def test_blind_reference_is_the_mean_image_of_every_camera_and_nothing_else():
+    from bevbench.training.module import blind_batch
+
     b = _batch()
-    out = ops.apply_instance(b, CAMS, cat.BLIND)
-    black = ops.black_image(16, 28)
-    assert torch.equal(out["images"], black.expand(3, len(CAMS), -1, -1, -1))
-    _unchanged(out, b, "intrinsics", "extrinsics", "trajectory", "bev")
+    for norm in (ops.IMAGENET, ((0.5,) * 3, (0.5,) * 3)):
+        out = ops.apply_instance(b, CAMS, cat.BLIND, norm=norm)
+        assert torch.equal(out["images"], torch.zeros_like(b["images"]))  # zeros after normalising, whatever the stats
+        assert torch.equal(out["images"], blind_batch(b)["images"])  # exactly evaluate's blind pass
+        _unchanged(out, b, "intrinsics", "extrinsics", "trajectory", "bev")
+    assert not torch.equal(ops.apply_instance(b, CAMS, cat.BLIND)["images"][0, 0], ops.black_image(16, 28))  # not black
     assert cat.BLIND.group == "reference" and cat.BLIND.key == "blind" and "blind" not in cat.CATALOGUE
 
 

@@ -24,7 +24,7 @@ def _check(name: str, *args: str) -> None:
     assert proc.returncode == 0, f"{name} failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
 
 
-UNIT_CHECKS = ["features:0", "features:1", "cache", "unet"]
+UNIT_CHECKS = ["features:0", "features:1", "cache", "unet", "generic"]
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +55,10 @@ def test_feature_cache_wraps_the_openvino_encoder_and_detach_restores_the_net(un
 
 def test_unet_stays_in_torch_with_a_note(unit_checks):
     _unit(unit_checks, "unet")
+
+
+def test_openvino_encoder_on_any_per_image_network(unit_checks):
+    _unit(unit_checks, "generic")
 
 
 def test_openvino_engine_on_the_smoke_sweep(smoke_sweep, tmp_path):

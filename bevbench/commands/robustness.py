@@ -6,6 +6,7 @@ import argparse
 
 def register(subparsers) -> None:
     from bevbench.robustness.catalogue import CATALOGUE, SCENES
+    from bevbench.robustness.device import ACCELERATORS
     from bevbench.robustness.engine import ENCODER_BATCH
 
     p = subparsers.add_parser(
@@ -32,18 +33,23 @@ def register(subparsers) -> None:
                    "2 threads cost 4-7x the CPU time in OpenMP spin-waits; 0 = torch's default)")
     p.add_argument("--no-fold", action="store_true", help="keep the BatchNorms (default: folded into the convolutions, "
                    "the same logits to 1e-4 and 1.35x less CPU time at the quick preset)")
+    p.add_argument("--accelerator", default="auto", choices=list(ACCELERATORS),
+                   help="where the model forwards run: cpu, gpu (CUDA) or auto (default: gpu when torch sees CUDA, else cpu); "
+                   "the loader workers decode and corrupt the images on the CPU either way")
     p.add_argument("--precision", default="32-true", choices=["32-true", "bf16-mixed"],
-                   help="32-true (default) or bf16-mixed: CPU bf16 autocast, faster on CPUs with AVX-512 BF16 / AMX, "
+                   help="32-true (default) or bf16-mixed: bf16 autocast (CPU or CUDA), faster on CPUs with AVX-512 BF16 / AMX, "
                    "about 1.1x on top of folding here, IoUs within 0.005 of fp32 on the smoke sweep (docs/robustness.md, Speed)")
     p.add_argument("--engine", default="torch", choices=["torch", "openvino"],
-                   help="what runs the CVTs' backbones: torch (default) or openvino (OpenVINO Runtime, pip install "
-                   "'bevbench[openvino]'; 1.6x less backbone time in fp32 with features equal to 3e-8, 1.8x in bf16; "
-                   "docs/robustness.md, Speed)")
-    p.add_argument("--encoder-batch", type=int, default=ENCODER_BATCH, metavar="N",
-                   help=f"images per call of a CVT's backbone, either engine (default {ENCODER_BATCH}; 0 = all images of a batch at "
-                   "once): the same features, 1.3-1.4x less backbone time than 32 images per call at the quick preset")
+                   help="what runs the backbones of the networks with a per-image encoder (CVT, lift): torch (default) or "
+                   "openvino (CPU only; OpenVINO Runtime, pip install 'bevbench[openvino]'; 1.6x less backbone time in fp32 "
+                   "with features equal to 3e-8, 1.8x in bf16; docs/robustness.md, Speed)")
+    p.add_argument("--encoder-batch", type=int, default=None, metavar="N",
+                   help=f"images per call of a per-image encoder, either engine (default {ENCODER_BATCH} on the CPU, the whole "
+                   "batch on a GPU; 0 = all images of a batch at once): the same features, 1.3-1.4x less backbone time than "
+                   "32 images per call at the quick preset on the CPU")
     p.add_argument("--devices", type=int, default=1, metavar="N",
-                   help="split the models over N CPU processes (Lightning Fabric ddp_spawn; default 1); --workers are shared out")
+                   help="split the models over N processes (Lightning Fabric ddp_spawn; default 1): N CPU processes, or N GPUs "
+                   "under --accelerator gpu; --workers are shared out")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
     p.add_argument("--no-log", action="store_true", help="log nothing to MLflow (no metrics on the children, no files on the parent)")
     p.set_defaults(func=run)
@@ -73,11 +79,13 @@ def run(args: argparse.Namespace) -> int:
         devices=args.devices,
         engine=args.engine,
         encoder_batch=args.encoder_batch,
+        accelerator=args.accelerator,
     )
     for model, s in result.summary.items():
         print(f"{model:>16}: clean mIoU {s['clean_mean_iou']:.3f}  mRR {s['mrr']:.3f}  worst {s['worst'] or '-'} ({s['worst_rr']:.2f})")
     for note in result.notes:
         print(f"note: {note}")
     rt = result.runtime
-    print(f"wrote {len(result.files)} files to {result.out_dir} ({result.frames} frames, {rt['wall_s']:.0f} s wall, {rt['cpu_s']:.0f} s CPU)")
+    print(f"wrote {len(result.files)} files to {result.out_dir} ({result.frames} frames on {rt.get('device_name', 'cpu')}, "
+          f"{rt['wall_s']:.0f} s wall, {rt['cpu_s']:.0f} s CPU)")
     return 0

@@ -1,11 +1,15 @@
-"""``--engine``: what runs the CVT's image encoder (the resize and the backbone) during a robustness pass.
+"""``--engine``: what runs a network's image encoder (the resize and the backbone) during a robustness pass.
+
+The engines apply to any network with a per-image encoder, the registry's contract for the CVT and lift
+(:func:`bevbench.robustness.cache.has_image_encoder`): a method ``encode_images(x [M,3,H,W])`` that is
+``backbone(resize_images(x))``, with the attributes ``backbone`` and ``input_hw``.
 
 * ``torch`` (default): PyTorch, as in training.
-* ``openvino``: each CVT's backbone (BatchNorms folded first, when ``fold``) is converted once with
-  ``openvino.convert_model`` and compiled for the CPU by OpenVINO Runtime, at the pass's precision
+* ``openvino`` (CPU only): each such network's backbone (BatchNorms folded first, when ``fold``) is converted once
+  with ``openvino.convert_model`` and compiled for the CPU by OpenVINO Runtime, at the pass's precision
   (``INFERENCE_PRECISION_HINT`` f32 for "32-true", bf16 for "bf16-mixed") and with torch's thread count. The
-  resize stays in torch (:meth:`~bevbench.models.cvt.CrossViewTransformer.resize_images`), and so does
-  everything after the backbone (the cross-view attention and the decoder: faster in torch here). Measured on
+  resize stays in torch (the network's ``resize_images``), and so does everything after the backbone (the CVT's
+  cross-view attention and decoder, lift's neck, lifting and BEV network: faster in torch here). Measured on
   the quick preset's backbone (2-core AMD EPYC with AVX-512 BF16, 1 thread, 8 frames of 4 cameras): fp32 51 vs
   87 ms/frame in torch with features equal to 3e-8; bf16 31 vs 51-61 ms/frame under torch's autocast, features
   within 4e-4 of fp32 (docs/robustness.md, Speed). Conversion takes about 5 s per model.
@@ -18,7 +22,7 @@ in bf16, OpenVINO bf16 26.9 instead of 37.3, while the cross-view attention and 
 whole batch (docs/robustness.md, Speed). Each image's features depend on that image alone (eval mode), so the
 outputs are those of one call to float rounding. 0 = all images of a batch in one call.
 
-The UNet runs in torch whatever the engine (it has no per-image encoder, and its whole network in OpenVINO
+A network without a per-image encoder (the UNet) runs in torch whatever the engine (the whole UNet in OpenVINO
 was slower than torch bf16 here: 42 vs 28 ms/frame); the run's notes say so. The converted encoder is an
 instance attribute of the network (``net.encode_images``), so the feature cache
 (:mod:`bevbench.robustness.cache`) wraps it as it wraps torch's, and the checkpoint is unchanged; at the end of
@@ -28,10 +32,12 @@ garbage collector to finalise at some later, arbitrary point).
 from __future__ import annotations
 
 import warnings
+import weakref
 
 import torch
 
 from bevbench.errors import BevbenchError
+from bevbench.robustness.cache import has_image_encoder
 
 ENGINES = ("torch", "openvino")
 #: Default of ``--encoder-batch``: images per call of a CVT's image encoder (module docstring).
@@ -56,13 +62,14 @@ def require_openvino():
 
 
 class OpenVinoEncoder:
-    """``[M,3,H,W] -> list of [M,C_s,H_s,W_s]`` like ``CrossViewTransformer.encode_images``, the backbone run by
-    OpenVINO Runtime (batch dimension dynamic, image size that of the network's input)."""
+    """``[M,3,H,W] -> list of [M,C_s,H_s,W_s]`` like the network's ``encode_images``, the backbone run by OpenVINO
+    Runtime (batch dimension dynamic, image size that of the network's input after ``resize_images``)."""
 
     def __init__(self, net, precision: str = "32-true", threads: int = 1):
         ov = require_openvino()
-        h, w = net.input_hw or net.image_hw
-        self.input_hw = net.input_hw  # no reference to the network: no cycle left for the garbage collector
+        with torch.no_grad():
+            h, w = net.resize_images(torch.zeros(1, 3, *net.image_hw)).shape[-2:]  # the backbone's input size
+        self._net = weakref.ref(net)  # for resize_images; no strong reference: no cycle for the garbage collector
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # OpenVINO traces with torch.jit.trace, which warns that it is deprecated
             model = ov.convert_model(net.backbone.eval(), example_input=torch.zeros(2, 3, h, w), input=[(-1, 3, h, w)])
@@ -82,12 +89,11 @@ class OpenVinoEncoder:
         self.request = self.compiled = None
 
     def __call__(self, x: torch.Tensor) -> list[torch.Tensor]:
-        from bevbench.models.cvt import resize_images
-
-        if self.compiled is None:
+        net = self._net()
+        if self.compiled is None or net is None:
             raise RuntimeError("this OpenVINO encoder was closed")
         with torch.autocast("cpu", enabled=False):
-            x = resize_images(x.float(), self.input_hw)  # [M,3,H',W']
+            x = net.resize_images(x.float())  # [M,3,H',W']
         res = self.request.infer([x.contiguous().numpy()])  # outputs copied out of the request
         return [torch.from_numpy(res[o]) for o in self.compiled.outputs]  # list of [M,C_s,H_s,W_s]
 
@@ -118,12 +124,11 @@ def check_encoder_batch(n: int) -> int:
 def apply_engine(label: str, net, engine: str, precision: str, threads: int, encoder_batch: int = 0) -> str | None:
     """Run ``net``'s image encoder on ``engine``, on at most ``encoder_batch`` images per call (> 0), in place;
     returns a note for the run when the engine does not apply to this network (None otherwise)."""
-    from bevbench.models.cvt import CrossViewTransformer
-
-    if not isinstance(net, CrossViewTransformer):
+    if not has_image_encoder(net):
         if engine == "torch":
             return None
-        return f"{label}: runs in torch under --engine {engine} (no per-image encoder; the whole UNet in OpenVINO was slower than torch)"
+        return (f"{label}: runs in torch under --engine {engine} (its network has no per-image encoder, encode_images; "
+                "the whole UNet in OpenVINO was slower than torch)")
     if engine == "openvino":
         net.encode_images = OpenVinoEncoder(net, precision, threads)
     if encoder_batch > 0:

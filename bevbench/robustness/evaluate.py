@@ -20,18 +20,26 @@ Each model is scored on its own ``bev.channels`` (road, lane, route, then option
 loader reads the union of the models' channels once (:func:`~bevbench.robustness.channels.union_channels`; the dataset must store them,
 :func:`~bevbench.robustness.channels.check_stored_channels`) and :func:`_model_batch` hands each model its own (``LoadedModel.bev_index``).
 
+Each model also gets the images in its own normalisation (``LoadedModel.norm``, the (mean, std) of its backbone's
+weights: :func:`bevbench.data.dataset.image_normalisation`): the loader's uint8 images (corrupted there) are
+normalised once per batch with the normalisation most models share (:func:`loader_normalisation`), and a model
+with other statistics gets them through the exact affine map between the two (:func:`renormalise`, once per batch
+and normalisation). Its black images (``camera-crash``, ``frame-lost``) are RGB 0 in its own normalisation; the
+blind reference is the mean image (zeros after normalising) as in ``evaluate``'s blind pass.
+
 Speed options (docs/robustness.md, Speed): ``fold`` folds each model's BatchNorms into the convolutions before
 anything runs (:func:`bevbench.models.fold.fold_batchnorm`, same logits to 1e-4), ``precision="bf16-mixed"``
-runs every forward under ``torch.autocast("cpu", torch.bfloat16)``, ``engine="openvino"`` runs the CVTs'
-backbones in OpenVINO Runtime (:mod:`bevbench.robustness.engine`), ``encoder_batch`` (default 8) caps the images
-per backbone call (either engine; same module), and ``devices`` > 1 splits the models over that many CPU
-processes (:mod:`bevbench.robustness.parallel`).
+runs every forward under bf16 autocast, ``engine="openvino"`` runs the backbones of the networks with a per-image
+encoder (``encode_images``: the CVT, lift) in OpenVINO Runtime on the CPU (:mod:`bevbench.robustness.engine`),
+``encoder_batch`` caps the images per encoder call (either engine; same module), ``device`` is where the
+forwards run (a CUDA device for ``--accelerator gpu``: :mod:`bevbench.robustness.device`), and ``devices`` > 1
+splits the models over that many processes (:mod:`bevbench.robustness.parallel`).
 """
 from __future__ import annotations
 
-import contextlib
 import copy
 import functools
+from collections import Counter
 import resource
 import time
 from dataclasses import dataclass, field
@@ -42,35 +50,21 @@ import pandas as pd
 import torch
 
 from bevbench.data import format as fmt
+from bevbench.data.dataset import IMAGENET, Normalisation
 from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
 from bevbench.robustness.cache import FeatureCache, attach
 from bevbench.robustness.channels import check_stored_channels, union_channels
+from bevbench.robustness.device import PRECISIONS, autocast, check_precision, module_device, to_device  # noqa: F401
 from bevbench.robustness.engine import ENCODER_BATCH, apply_engine, check_encoder_batch, check_engine, detach
 from bevbench.robustness.loader import PassDataset, collate_passes, frame_ids, frame_subset, worker_init
 from bevbench.robustness.ops import apply_instance, translation_error, yaw_error
 
 CHANNEL_NAMES = tuple(fmt.CHANNELS)  # the study's three, first in every model's channel list
-PRECISIONS = ("32-true", "bf16-mixed")  # --precision of the robustness pass
 
 
 def _never() -> bool:
     return False
-
-
-def check_precision(precision: str) -> str:
-    """``precision`` if it is one of :data:`PRECISIONS` ("32" is "32-true"), else a :class:`BevbenchError`."""
-    p = "32-true" if str(precision) in ("32", "fp32") else str(precision)
-    if p not in PRECISIONS:
-        raise BevbenchError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}", field="--precision")
-    return p
-
-
-def autocast(precision: str):
-    """The context the model forwards run in: bf16 autocast on CPU for "bf16-mixed", nothing for fp32."""
-    if precision == "bf16-mixed":
-        return torch.autocast("cpu", dtype=torch.bfloat16)
-    return contextlib.nullcontext()
 
 
 @dataclass
@@ -88,6 +82,15 @@ class LoadedModel:
     cache: FeatureCache | None = None
     calibration_free: bool = False  # output unchanged under perturbed K and E (checked on a batch)
     fixed_cameras: str = ""  # why the model cannot run with fewer cameras ("" = it can)
+    norm: Normalisation | None = None  # (mean, std) of its images; None: image_normalisation of its config
+
+    def __post_init__(self):
+        if self.norm is None:
+            from bevbench.data.dataset import image_normalisation
+
+            cfg = getattr(self.module, "cfg", None)
+            self.norm = image_normalisation(cfg.model) if cfg is not None else IMAGENET
+        self.norm = (tuple(float(v) for v in self.norm[0]), tuple(float(v) for v in self.norm[1]))
 
 
 @dataclass
@@ -102,28 +105,64 @@ class Pass:
 
 
 
+# ----------------------------------------------------------------------------------------------- normalisation
+def loader_normalisation(models: list[LoadedModel]) -> Normalisation:
+    """The normalisation the loader's images get: the one most models share (the first in model order on a tie),
+    so that only the others need :func:`renormalise`."""
+    counts = Counter(m.norm for m in models)
+    return max(counts, key=lambda n: (counts[n], -[m.norm for m in models].index(n))) if models else IMAGENET
+
+
+def renormalise(images: torch.Tensor, src: Normalisation, dst: Normalisation) -> torch.Tensor:
+    """``images`` [...,3,H,W] normalised with ``src`` = (mean, std) as normalised with ``dst``: the exact affine map
+    ``x_dst = x_src * (s_src / s_dst) + (m_src - m_dst) / s_dst`` (coefficients in float64), ``images`` itself
+    when the two are the same."""
+    if src == dst:
+        return images
+    m0, s0, m1, s1 = (torch.tensor(v, dtype=torch.float64) for v in (*src, *dst))
+    scale = (s0 / s1).to(images.dtype).view(3, 1, 1).to(images.device)  # [3,1,1]
+    shift = ((m0 - m1) / s1).to(images.dtype).view(3, 1, 1).to(images.device)  # [3,1,1]
+    return images * scale + shift  # [...,3,H,W]
+
+
 # ----------------------------------------------------------------------------------------------- probing
-def _model_batch(batch: dict[str, Any], m: LoadedModel) -> dict[str, Any]:
-    idx = torch.tensor(m.index)
+def _model_batch(batch: dict[str, Any], m: LoadedModel, images: torch.Tensor | None = None) -> dict[str, Any]:
+    """Model ``m``'s batch: its cameras (``m.index``) and BEV channels (``m.bev_index``) of the loader's ``batch``,
+    images from ``images`` (the batch's images in ``m``'s normalisation, :func:`renormalise`) when given."""
+    images = batch["images"] if images is None else images  # [B,N_all,3,H,W]
+    idx = torch.tensor(m.index, device=images.device)
     out = {k: batch[k] for k in ("trajectory", "town", "route", "frame", "segment")}
     same = not m.bev_index or m.bev_index == list(range(batch["bev"].shape[1]))  # no index set: the loader's channels
-    out["bev"] = batch["bev"] if same else batch["bev"].index_select(1, torch.tensor(m.bev_index, dtype=torch.long))  # [B,C_m,h,w]
-    for k in ("images", "intrinsics", "extrinsics"):
-        out[k] = batch[k].index_select(1, idx)
+    out["bev"] = batch["bev"] if same else batch["bev"].index_select(1, torch.tensor(m.bev_index, dtype=torch.long,
+                                                                                       device=batch["bev"].device))  # [B,C_m,h,w]
+    out["images"] = images.index_select(1, idx)  # [B,N,3,H,W]
+    for k in ("intrinsics", "extrinsics"):
+        out[k] = batch[k].index_select(1, idx.to(batch[k].device))
+    return out
+
+
+def _per_norm(batch: dict[str, Any], models: list[LoadedModel], src: Normalisation) -> dict[Normalisation, torch.Tensor]:
+    """The batch's images (normalised with ``src``) in each normalisation the ``models`` use, each computed once."""
+    out = {src: batch["images"]}
+    for m in models:
+        if m.norm not in out:
+            out[m.norm] = renormalise(batch["images"], src, m.norm)  # [B,N,3,H,W]
     return out
 
 
 @torch.inference_mode()
-def probe(m: LoadedModel, batch: dict[str, Any]) -> None:
+def probe(m: LoadedModel, batch: dict[str, Any], images: torch.Tensor | None = None) -> None:
     """Set ``m.calibration_free`` (same output under a 30 deg / 1 m / 1.5x-focal calibration change) and
-    ``m.fixed_cameras`` (the reason the model cannot run with one camera fewer, "" if it can)."""
-    mb = _model_batch(batch, m)
+    ``m.fixed_cameras`` (the reason the model cannot run with one camera fewer, "" if it can). ``images``: the
+    batch's images in ``m``'s normalisation (default the batch's own)."""
+    mb = _model_batch(batch, m, images)
     ref = m.module(mb)
+    K = mb["intrinsics"]
     bent = dict(mb, extrinsics=translation_error(yaw_error(mb["extrinsics"], m.cameras, 30.0), m.cameras, 1.0),
-                intrinsics=mb["intrinsics"] * torch.tensor([1.5, 1.5, 1.0]).view(3, 1))
+                intrinsics=K * torch.tensor([1.5, 1.5, 1.0], dtype=K.dtype, device=K.device).view(3, 1))
     m.calibration_free = bool(torch.equal(ref, m.module(bent)))
     if len(m.cameras) > 1:
-        fewer = apply_instance(mb, m.cameras, cat.Instance("camera-removed", 1, (m.cameras[0],)))
+        fewer = apply_instance(mb, m.cameras, cat.Instance("camera-removed", 1, (m.cameras[0],)), norm=m.norm)
         try:
             m.module(fewer)
         except (BevbenchError, RuntimeError) as exc:
@@ -159,16 +198,20 @@ def plan(models: list[LoadedModel], sel: cat.Selection) -> tuple[list[Pass], dic
 def _detached_after(fn):
     """Decorator of :func:`evaluate_models`: whether it returns or raises (a bad ``--scene`` folder is found after
     the engines are applied), every model's network is left as it came, without the feature cache or the engine
-    (:func:`~bevbench.robustness.engine.detach`: an OpenVINO encoder is closed), and ``LoadedModel.cache`` is None."""
+    (:func:`~bevbench.robustness.engine.detach`: an OpenVINO encoder is closed), on the device it came on (a GPU run
+    moves it back), and ``LoadedModel.cache`` is None."""
 
     @functools.wraps(fn)
     def run(models: list[LoadedModel], *args, **kwargs):
+        where = [module_device(m.module) for m in models]
         try:
             return fn(models, *args, **kwargs)
         finally:
-            for m in models:
+            for m, dev in zip(models, where):
                 detach(m.module.net)
                 m.cache = None
+                if module_device(m.module) != dev:
+                    m.module.to(dev)
 
     return run
 
@@ -189,11 +232,14 @@ def evaluate_models(
     precision: str = "32-true",
     engine: str = "torch",
     encoder_batch: int = ENCODER_BATCH,
+    device: str | torch.device = "cpu",
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
-    BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under CPU bf16 autocast, ``engine``
-    "openvino" runs the CVTs' image encoders in OpenVINO, and with ``encoder_batch`` > 0 (either engine) they run
-    on at most that many images per call (:mod:`bevbench.robustness.engine`, in place, undone at the end).
+    BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under bf16 autocast, ``engine``
+    "openvino" runs the image encoders (networks with ``encode_images``) in OpenVINO on the CPU, and with
+    ``encoder_batch`` > 0 (either engine) they run on at most that many images per call
+    (:mod:`bevbench.robustness.engine`, in place, undone at the end). ``device``: where the forwards run (the
+    models are moved there and back; a CUDA device only with ``engine="torch"``).
 
     Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
     """
@@ -212,6 +258,10 @@ def evaluate_models(
     precision = check_precision(precision)
     engine = check_engine(engine)
     encoder_batch = check_encoder_batch(encoder_batch)
+    device = torch.device(device)
+    if device.type != "cpu" and engine != "torch":
+        raise BevbenchError(f"--engine {engine} runs on the CPU only; use --engine torch on a GPU (or --accelerator cpu)",
+                            field="--engine")
     if batch_size <= 0 or workers < 0:
         raise BevbenchError(f"batch size must be > 0 and workers >= 0, got {batch_size}, {workers}", field="--batch-size/--workers")
     t_wall, t_cpu = time.perf_counter(), time.process_time()
@@ -238,18 +288,28 @@ def evaluate_models(
     all_ids = frame_ids(base)
     ids = [all_ids[i] for i in subset]
 
+    norm = loader_normalisation(models)  # the loader's; the other models' images through renormalise()
+    others = sorted({m.norm for m in models} - {norm})
+    if others:
+        notes.append(f"images normalised with mean {list(norm[0])}, std {list(norm[1])} (loader) and re-normalised exactly "
+                     f"for {', '.join(m.label for m in models if m.norm != norm)} ({len(others)} other normalisation(s))")
+
     # probe each model on one batch, then plan the passes and instances
-    sample = finalize_batch(collate_passes([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]]))
+    sample = collate_passes([dict(base[int(i)], **{"pass": 0}) for i in subset[: min(batch_size, len(subset))]])
+    sample = finalize_batch(to_device(sample, device), norm)
     folded = {m.label: fold_batchnorm(m.module.eval()) if fold else 0 for m in models}
+    for m in models:
+        m.module.to(device)
     t_engine = time.perf_counter()
     for m in models:
         note = apply_engine(m.label, m.module.net, engine, precision, torch.get_num_threads(), encoder_batch)
         if note:
             notes.append(note)
     engine_s = time.perf_counter() - t_engine
+    sample_images = _per_norm(sample, models, norm)
     for m in models:
-        with autocast(precision):
-            probe(m, sample)
+        with autocast(precision, device):
+            probe(m, sample, sample_images[m.norm])
         m.cache = attach(m.module.net)
     passes, per_model, scenes = plan(models, sel)
     bases = [torch.utils.data.Subset(base, subset.tolist())]
@@ -271,24 +331,26 @@ def evaluate_models(
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=batches, num_workers=int(workers), collate_fn=collate_passes,
         worker_init_fn=worker_init if workers else None, prefetch_factor=2 if workers else None,
+        pin_memory=device.type == "cuda",
     )
     metrics: dict[tuple[str, cat.Instance], BevIoU] = {}
     for m in models:
         for insts in per_model[m.label]:
             for inst in insts:
                 if inst.applicable:
-                    metrics[(m.label, inst)] = metric = BevIoU(m.threshold, m.channels)
+                    metrics[(m.label, inst)] = metric = BevIoU(m.threshold, m.channels).to(device)
                     # under --devices N each process has its own models: torchmetrics must not all-reduce the states
                     metric.distributed_available_fn = _never
     n_forward = 0
-    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode(), autocast(precision):
+    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode(), autocast(precision, device):
         task = bar.add_task(f"robustness {town}", total=len(batches))
         for batch in loader:
             p = batch.pop("pass")[0]
             t0 = time.perf_counter()
-            batch = finalize_batch(batch)
+            batch = finalize_batch(to_device(batch, device), norm)
+            images = _per_norm(batch, models, norm)  # the images in each model's normalisation
             for m in models:
-                mb = _model_batch(batch, m)
+                mb = _model_batch(batch, m, images[m.norm])
                 if m.cache is not None:
                     m.cache.enabled = passes[p].kind == "clean"
                 clean_probs = None
@@ -298,7 +360,7 @@ def evaluate_models(
                     if inst.group == "calibration" and m.calibration_free and clean_probs is not None:
                         probs = clean_probs
                     else:
-                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed)).float())  # [B,C_m,h,w]
+                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed, m.norm)).float())  # [B,C_m,h,w]
                         n_forward += 1
                     if inst.corruption == "clean":
                         clean_probs = probs
@@ -346,6 +408,9 @@ def evaluate_models(
         "engine": engine,
         "encoder_batch": encoder_batch,
         "engine_setup_s": round(engine_s, 3),
+        "accelerator": "gpu" if device.type == "cuda" else device.type,
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "normalisations": {m.label: {"mean": list(m.norm[0]), "std": list(m.norm[1])} for m in models},
         "devices": 1,
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
         "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],

@@ -7,8 +7,12 @@
   the model's camera set, and severity 3 differs from severity 1 only in the strength (same blur direction,
   same fog patches, same noise pattern scaled).
 * **Sensor failures** and **calibration errors** change one model's batch (:func:`apply_instance`): a
-  black image is the normalised value of RGB 0 (exactly what the loader gives for a black JPEG), a removed
-  camera drops its image, K and E; calibration errors change only K or E and never the images.
+  black image is the value of RGB 0 in the model's own normalisation (``norm`` = its (mean, std): exactly what the
+  loader gives that model for a black JPEG), a removed camera drops its image, K and E; calibration errors change
+  only K or E and never the images.
+* **The blind reference** is not black: every camera image is the normalisation's mean image, all zeros after
+  normalising, as in ``evaluate``'s blind pass (:func:`bevbench.training.module.blind_batch`), so its IoUs are
+  those of ``{split}/blind/iou_<channel>`` on the same frames.
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from bevbench.data.dataset import IMAGENET_MEAN, IMAGENET_STD
+from bevbench.data.dataset import IMAGENET, Normalisation
 from bevbench.geometry import carla_matrix
 from bevbench.robustness.catalogue import CATALOGUE, Instance
 
@@ -103,9 +107,10 @@ class ImageCorruptor:
 
 
 # ----------------------------------------------------------------------------------------------- sensor
-def black_image(height: int, width: int, dtype=torch.float32) -> torch.Tensor:
-    """The normalised model input of an all-black RGB image, [3,H,W] (``(0 - mean) / std`` per channel)."""
-    value = -torch.tensor(IMAGENET_MEAN, dtype=torch.float64) / torch.tensor(IMAGENET_STD, dtype=torch.float64)
+def black_image(height: int, width: int, dtype=torch.float32, norm: Normalisation = IMAGENET) -> torch.Tensor:
+    """The model input of an all-black RGB image under ``norm`` = (mean, std), [3,H,W] (``(0 - mean) / std`` per
+    channel)."""
+    value = -torch.tensor(norm[0], dtype=torch.float64) / torch.tensor(norm[1], dtype=torch.float64)
     return value.to(dtype).view(3, 1, 1).expand(3, height, width)
 
 
@@ -118,13 +123,19 @@ def lost_mask(seed: int, p: float, towns: Sequence[str], routes: Sequence[int], 
     return u < float(p)
 
 
-def blacken(images: torch.Tensor, mask: torch.Tensor | np.ndarray) -> torch.Tensor:
-    """A copy of normalised ``images`` [B,N,3,H,W] with the cameras of bool ``mask`` [B,N] black."""
+def blacken(images: torch.Tensor, mask: torch.Tensor | np.ndarray, norm: Normalisation = IMAGENET) -> torch.Tensor:
+    """A copy of ``images`` [B,N,3,H,W] (normalised with ``norm``) with the cameras of bool ``mask`` [B,N] black."""
     mask = torch.as_tensor(np.asarray(mask), dtype=torch.bool)
     out = images.clone()
     if mask.any():
-        out[mask] = black_image(*images.shape[-2:], dtype=images.dtype).to(images.device)
+        out[mask.to(images.device)] = black_image(*images.shape[-2:], dtype=images.dtype, norm=norm).to(images.device)
     return out
+
+
+def blind_images(images: torch.Tensor) -> torch.Tensor:
+    """The blind reference's images: every camera the normalisation's mean image, i.e. zeros [B,N,3,H,W] (what
+    ``evaluate``'s blind pass feeds, :func:`bevbench.training.module.blind_batch`), whatever the normalisation."""
+    return torch.zeros_like(images)
 
 
 # ----------------------------------------------------------------------------------------------- calibration
@@ -181,13 +192,14 @@ def fov_error(K: torch.Tensor, cameras: Sequence[str], deg: float, seed: int = 0
 
 
 # ----------------------------------------------------------------------------------------------- per model
-def apply_instance(batch: dict[str, Any], cameras: Sequence[str], inst: Instance, seed: int = 0) -> dict[str, Any]:
-    """The model batch (normalised float images ``[B,N,3,H,W]`` of ``cameras``) under a sensor or calibration
-    instance; image and scene corruptions (already in the images) and ``clean`` return ``batch`` itself.
-    Only the changed tensors are copies."""
+def apply_instance(batch: dict[str, Any], cameras: Sequence[str], inst: Instance, seed: int = 0,
+                   norm: Normalisation = IMAGENET) -> dict[str, Any]:
+    """The model batch (float images ``[B,N,3,H,W]`` of ``cameras``, normalised with ``norm`` = the model's
+    (mean, std)) under a sensor or calibration instance or the blind reference; image and scene corruptions
+    (already in the images) and ``clean`` return ``batch`` itself. Only the changed tensors are copies."""
     name = inst.corruption
-    if name == "blind":  # the blind reference: every camera black
-        return dict(batch, images=blacken(batch["images"], np.ones(batch["images"].shape[:2], bool)))
+    if name == "blind":  # the blind reference: every camera the mean image (zeros), as evaluate's blind pass
+        return dict(batch, images=blind_images(batch["images"]))
     if name not in CATALOGUE or CATALOGUE[name].group in ("image", "scene"):
         return batch
     level = CATALOGUE[name].level(inst.severity)
@@ -195,11 +207,11 @@ def apply_instance(batch: dict[str, Any], cameras: Sequence[str], inst: Instance
     if name == "camera-crash":
         mask = np.zeros(batch["images"].shape[:2], bool)
         mask[:, [cameras.index(c) for c in inst.variant]] = True
-        out["images"] = blacken(batch["images"], mask)
+        out["images"] = blacken(batch["images"], mask, norm)
     elif name == "frame-lost":
-        out["images"] = blacken(batch["images"], lost_mask(seed, level, batch["town"], batch["route"], batch["frame"], cameras))
+        out["images"] = blacken(batch["images"], lost_mask(seed, level, batch["town"], batch["route"], batch["frame"], cameras), norm)
     elif name == "camera-removed":
-        keep = torch.tensor([i for i, c in enumerate(cameras) if c not in inst.variant])
+        keep = torch.tensor([i for i, c in enumerate(cameras) if c not in inst.variant], device=batch["images"].device)
         for k in ("images", "intrinsics", "extrinsics"):
             out[k] = batch[k].index_select(1, keep)
     elif name == "extrinsic-yaw":

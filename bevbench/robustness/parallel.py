@@ -1,4 +1,6 @@
-"""``--devices N``: the models of a robustness pass split over N CPU processes (Lightning Fabric, ``ddp_spawn``).
+"""``--devices N``: the models of a robustness pass split over N processes (Lightning Fabric, ``ddp_spawn``): N CPU
+processes under ``--accelerator cpu``, one process per GPU under ``--accelerator gpu`` (each rank's forwards on its
+own device, ``fabric.device``; the collectives over gloo either way, since they only carry the results).
 
 Each rank evaluates its share of the sweep's children (round robin in the paper's model order, so the CVTs
 and UNets spread over the ranks) with :func:`bevbench.robustness.evaluate.evaluate_models` -- its own loader,
@@ -40,7 +42,8 @@ def _rank_main(fabric, models, data, town, sel, kwargs: dict[str, Any], threads:
     error = None
     try:
         if mine:
-            result = evaluate_models(mine, data, town, sel, progress=bool(kwargs.pop("progress", False)) and rank == 0, **kwargs)
+            result = evaluate_models(mine, data, town, sel, progress=bool(kwargs.pop("progress", False)) and rank == 0,
+                                     device=fabric.device, **kwargs)
     except BevbenchError as exc:  # a user error on one rank: every rank must still reach the collectives
         error = str(exc)
     gathered: list[Any] = [None] * world
@@ -77,17 +80,25 @@ def merge(gathered: list[tuple[int, Any, str | None]], labels: list[str]) -> tup
     return rows, runtime, notes, parts[0][3]
 
 
-def evaluate_parallel(models, data, town, sel, *, devices: int, threads: int = 1, **kwargs) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
-    """:func:`~bevbench.robustness.runner.evaluate_models` with the models split over ``devices`` CPU processes
-    (module docstring); ``kwargs`` are evaluate_models' (frames, seed, batch_size, workers per rank, fold,
-    precision, progress)."""
+def evaluate_parallel(models, data, town, sel, *, devices: int, threads: int = 1, accelerator: str = "cpu",
+                      **kwargs) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
+    """:func:`~bevbench.robustness.runner.evaluate_models` with the models split over ``devices`` processes, CPU
+    ones or one per GPU for ``accelerator`` "gpu" (module docstring); ``kwargs`` are evaluate_models' (frames,
+    seed, batch_size, workers per rank, fold, precision, engine, encoder_batch, progress)."""
     from lightning.fabric import Fabric
+    from lightning.fabric.strategies import DDPStrategy
 
     if devices < 1:
         raise BevbenchError(f"must be >= 1, got {devices}", field="--devices")
+    if accelerator not in ("cpu", "gpu"):
+        raise BevbenchError(f"expected cpu or gpu, got {accelerator!r}", field="--accelerator")
     devices = min(int(devices), len(models))
     t0 = time.perf_counter()
-    fabric = Fabric(accelerator="cpu", devices=devices, strategy="ddp_spawn")
+    if accelerator == "gpu":
+        strategy = DDPStrategy(start_method="spawn", process_group_backend="gloo")  # the results are Python objects
+        fabric = Fabric(accelerator="cuda", devices=devices, strategy=strategy)
+    else:
+        fabric = Fabric(accelerator="cpu", devices=devices, strategy="ddp_spawn")
     gathered = fabric.launch(_rank_main, models, data, town, sel, dict(kwargs), int(threads))
     rows, runtime, notes, n = merge(gathered, [m.label for m in models])
     wall = time.perf_counter() - t0

@@ -20,6 +20,7 @@ import torch
 
 from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
+from bevbench.robustness.device import resolve_accelerator
 from bevbench.robustness.engine import ENCODER_BATCH, check_encoder_batch, check_engine
 from bevbench.robustness.evaluate import (  # noqa: F401  (re-exported: defined here before the split)
     CHANNEL_NAMES, PRECISIONS, LoadedModel, Pass, _model_batch, autocast, check_precision, evaluate_models, plan, probe,
@@ -100,13 +101,17 @@ def run_robustness(
     precision: str = "32-true",
     devices: int = 1,
     engine: str = "torch",
-    encoder_batch: int = ENCODER_BATCH,
+    encoder_batch: int | None = None,
+    accelerator: str = "auto",
 ) -> RobustnessResult:
     """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
     (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
     ``log_to_mlflow`` is False, log ``{town}-robust/...`` metrics on each child and the files on the parent.
     ``threads`` > 0 sets torch's intra-op threads of this process (0: leave torch's default). ``fold``,
-    ``precision``, ``engine``, ``encoder_batch`` and ``devices`` are the speed options (module docstring)."""
+    ``precision``, ``engine``, ``encoder_batch`` and ``devices`` are the speed options (module docstring);
+    ``accelerator`` auto | cpu | gpu where the forwards run (:mod:`bevbench.robustness.device`; ``devices`` then
+    counts GPUs); ``encoder_batch`` None: :data:`~bevbench.robustness.engine.ENCODER_BATCH` images per encoder call
+    on the CPU, the whole batch (0) on a GPU."""
     from bevbench.report.build import find_data_dir
     from bevbench.report.data import load_sweep
     from bevbench.robustness import outputs
@@ -115,13 +120,14 @@ def run_robustness(
     sel = selection or cat.make_selection()
     precision = check_precision(precision)
     engine = check_engine(engine)
-    encoder_batch = check_encoder_batch(encoder_batch)
+    if devices < 1:
+        raise BevbenchError(f"must be >= 1, got {devices}", field="--devices")
+    accelerator = resolve_accelerator(accelerator, devices=devices, engine=engine)
+    encoder_batch = check_encoder_batch((ENCODER_BATCH if accelerator == "cpu" else 0) if encoder_batch is None else encoder_batch)
     if engine != "torch":
         from bevbench.robustness.engine import require_openvino
 
         require_openvino()  # not installed: the one-line error before the sweep is loaded
-    if devices < 1:
-        raise BevbenchError(f"must be >= 1, got {devices}", field="--devices")
     if threads < 0:
         raise BevbenchError(f"must be >= 0, got {threads}", field="--threads")
     if threads:
@@ -139,10 +145,11 @@ def run_robustness(
     kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision, engine=engine,
                   encoder_batch=encoder_batch)
     if devices > 1 and len(models) > 1:
-        rows, runtime, more, n = evaluate_parallel(models, data, town, sel, devices=devices, threads=threads,
+        rows, runtime, more, n = evaluate_parallel(models, data, town, sel, devices=devices, threads=threads, accelerator=accelerator,
                                                    workers=-(-int(workers) // int(devices)), **kwargs)
     else:
-        rows, runtime, more, n = evaluate_models(models, data, town, sel, workers=workers, **kwargs)
+        rows, runtime, more, n = evaluate_models(models, data, town, sel, workers=workers,
+                                                 device="cuda" if accelerator == "gpu" else "cpu", **kwargs)
     runtime["load_s"] = load_s
     runtime["wall_s"] += load_s
     runtime["cpu_s"] += load_cpu
