@@ -30,9 +30,9 @@ def robust(smoke_sweep, tmp_path_factory):
 
 
 def test_writes_every_file(robust):
-    for name in outputs.FILES:
+    for name in outputs.OUTPUT_FILES:
         assert (robust / name).is_file() and (robust / name).stat().st_size > 0, name
-    assert png_is_nonblank(robust / "robustness.png")
+    assert png_is_nonblank(robust / "robustness.png") and png_is_nonblank(robust / "robustness_gain.png")
     md = (robust / "robustness.md").read_text()
     assert "## Summary" in md and "mRR" in md and all(m in md for m in MODEL_ORDER)
     assert r"\toprule" in (robust / "robustness.tex").read_text()
@@ -74,6 +74,52 @@ def test_blind_reference_row_is_reported_and_left_out_of_the_mrr(robust):
     assert "Blind mIoU (ratio)" in md and "| blind | – |" in md
 
 
+def test_share_of_the_vision_gain_kept_is_in_the_csv_and_summary(robust):
+    from bevbench.robustness.gain import BLIND_GAIN
+
+    js = json.loads((robust / "robustness.json").read_text())
+    csv = pd.read_csv(robust / "robustness.csv")
+    agg = csv[csv["variant"] == "all"]
+    for m in MODEL_ORDER:
+        a = agg[agg["model"] == m].set_index(["corruption", "severity"])
+        clean, blind = a.loc[("clean", 0)], a.loc[("blind", 0)]
+        s = js["summary"][m]
+        for c in ("road", "lane", "route"):
+            gain = clean[f"iou_{c}"] - blind[f"iou_{c}"]
+            assert abs(s[f"vision_gain_{c}"] - gain) < 1e-9
+            fog = a.loc[("fog", 3)]
+            want = (fog[f"iou_{c}"] - blind[f"iou_{c}"]) / gain if abs(gain) >= BLIND_GAIN else float("nan")
+            assert (pd.isna(want) and pd.isna(fog[f"gain_kept_{c}"])) or abs(fog[f"gain_kept_{c}"] - want) < 1e-9
+        assert s["blind_model"] == (abs(s["vision_gain"]) < BLIND_GAIN)
+    assert "## Vision gain and the share of it each corruption keeps" in (robust / "robustness.md").read_text()
+
+
+def test_blind_reference_equals_evaluate_on_the_same_frames(smoke_sweep, tmp_path):
+    """The blind row (every camera the normalisation's mean image) on all of Town02's frames equals each child's
+    ``Town02/blind/iou_<ch>`` from evaluate (the sweep's Town02 split) to 1e-4, and clean / vision gain likewise. Settings
+    that keep the arithmetic evaluate's: fp32, torch on the CPU, BatchNorms not folded, the whole batch per encoder call
+    and evaluate's batch size (the smoke preset's loader.batch_size, 4)."""
+    from bevbench.config import resolve
+
+    out = tmp_path / "same"
+    argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(out), "--no-log",
+            "--corruptions", "camera-crash", "--severities", "1", "--workers", "0", "--threads", "1", "--accelerator", "cpu",
+            "--precision", "32-true", "--engine", "torch", "--no-fold", "--encoder-batch", "0",
+            "--batch-size", str(resolve("smoke").loader.batch_size)]
+    assert main(argv) == 0
+    js = json.loads((out / "robustness.json").read_text())
+    client = mlflow.MlflowClient(smoke_sweep["uri"])
+    children = client.search_runs([client.get_run(smoke_sweep["parent"]).info.experiment_id],
+                                  f"tags.mlflow.parentRunId = '{smoke_sweep['parent']}'")
+    metrics = {r.info.run_name: r.data.metrics for r in children}
+    assert set(js["summary"]) == set(MODEL_ORDER) and js["frames"] >= 8
+    for m, s in js["summary"].items():
+        for c in ("road", "lane", "route"):
+            assert abs(s[f"blind_iou_{c}"] - metrics[m][f"Town02/blind/iou_{c}"]) <= 1e-4, (m, c)
+            assert abs(s[f"clean_iou_{c}"] - metrics[m][f"Town02/iou_{c}"]) <= 1e-4, (m, c)
+            assert abs(s[f"vision_gain_{c}"] - metrics[m][f"Town02/vision_gain/iou_{c}"]) <= 1e-4, (m, c)
+
+
 def test_metrics_on_children_and_files_on_parent(robust, smoke_sweep):
     client = mlflow.MlflowClient(smoke_sweep["uri"])
     children = client.search_runs([client.get_run(smoke_sweep["parent"]).info.experiment_id],
@@ -81,11 +127,11 @@ def test_metrics_on_children_and_files_on_parent(robust, smoke_sweep):
     by_name = {r.info.run_name: r.data.metrics for r in children}
     cvt, unet = by_name["cvt-l1-4cam"], by_name["unet-l1-4cam"]
     for key in ("Town02-robust/clean/iou_road", "Town02-robust/camera-crash-1/iou_lane", "Town02-robust/fog-3/iou_route",
-                "Town02-robust/camera-removed-1/iou_road"):
+                "Town02-robust/camera-removed-1/iou_road", "Town02-robust/vision_gain", "Town02-robust/vision_gain_road"):
         assert key in cvt, key
     assert "Town02-robust/fog-1/iou_road" in unet and "Town02-robust/camera-removed-1/iou_road" not in unet
     arts = {a.path for a in client.list_artifacts(smoke_sweep["parent"], "report/Town02")}
-    assert {f"report/Town02/{n}" for n in outputs.FILES} <= arts
+    assert {f"report/Town02/{n}" for n in outputs.OUTPUT_FILES} <= arts
 
 
 def test_report_md_gains_a_robustness_section(robust):

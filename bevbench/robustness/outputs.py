@@ -8,7 +8,12 @@ Files (in the report folder of the town, ``reports/<sweep id>/<town>/``)::
     robustness.csv         every result: per model, corruption, severity and camera variant ("all" = the mean
                            over variants), IoU and resilience rate per channel
     robustness.png         IoU per channel against severity (0 = clean), one line per model, a panel per corruption
+    robustness_gain.png    the share of the vision gain kept (mIoU, then per channel) against severity, likewise
     robustness.json        the same numbers, the catalogue's parameters, the runtime, the notes
+
+**Share of the vision gain kept** (:mod:`bevbench.robustness.gain`): ``(IoU_c - IoU_blind) / (IoU_clean -
+IoU_blind)`` per channel (``gain_kept_<channel>``) and of the mean IoU (``gain_kept``), undefined where the vision
+gain is below 0.01 ("blind" models); in the md/tex tables, the CSV, the JSON summary and ``robustness_gain.png``.
 
 **Resilience rate** (RoboBEV): RR = IoU under the corruption / clean IoU on the same frames, per channel. The
 mean resilience rate (mRR) of a channel is the mean over corruptions of the mean over severities; the overall
@@ -38,12 +43,18 @@ from bevbench.report.robustness import (  # noqa: E402, F401  (FILES, START, END
     markdown_table, report_section, summary_markdown, update_report_md,
 )
 from bevbench.robustness import catalogue as cat  # noqa: E402
+from bevbench.robustness import gain as G  # noqa: E402
+from bevbench.robustness.figures import iou_limits, severity_figure  # noqa: E402
+
+#: Every file a run writes (the report's FILES, then the gain figure).
+OUTPUT_FILES = (*FILES, G.GAIN_FIGURE)
 
 
 # ----------------------------------------------------------------------------------------------- numbers
 def aggregate(rows: pd.DataFrame) -> pd.DataFrame:
     """One row per model, corruption and severity: IoU per channel averaged over the camera variants, the
-    resilience rate per channel (``rr_<channel>``), ``mean_iou`` and ``rr`` (means over the channels)."""
+    resilience rate per channel (``rr_<channel>``), ``mean_iou`` and ``rr`` (means over the channels), and the share
+    of the vision gain kept (``gain_kept_<channel>``, ``gain_kept``: :func:`bevbench.robustness.gain.add_gain_kept`)."""
     chans = channels_in(rows.columns)
     ious = [f"iou_{c}" for c in chans]
     rows = rows.assign(**{c: np.nan for c in ious if c not in rows.columns})
@@ -64,7 +75,8 @@ def aggregate(rows: pd.DataFrame) -> pd.DataFrame:
     agg["rr"] = agg[[f"rr_{c}" for c in CHANNELS]].mean(axis=1)
     order = {n: i for i, n in enumerate([*cat.UNGRADED, *cat.CATALOGUE])}
     agg["_o"] = agg["corruption"].map(order)
-    return agg.sort_values(["model", "_o", "severity"], kind="stable").drop(columns="_o").reset_index(drop=True)
+    agg = agg.sort_values(["model", "_o", "severity"], kind="stable").drop(columns="_o").reset_index(drop=True)
+    return G.add_gain_kept(agg)
 
 
 def _mrr(part: pd.DataFrame, col: str) -> float:
@@ -150,48 +162,9 @@ def latex_table(head: list[str], rows: list[list[str]], caption: str, label: str
 # ----------------------------------------------------------------------------------------------- figure
 def figure(agg: pd.DataFrame, models: list[str], title: str):
     """IoU per channel against severity (x = 0 is clean), one line per model, one panel row per corruption."""
-    import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
-
-    from bevbench.report.figures import model_color
-
-    corrs = [c for c in cat.CATALOGUE if c in set(agg["corruption"])]
     shown = [*HEADINGS, *[c for c in channels_in(agg.columns) if c in EXTRA_HEADINGS and agg[f"iou_{c}"].notna().any()]]
-    k = len(shown)
-    n = max(1, len(corrs))
-    blocks = 2 if n > 6 and k == 3 else 1
-    nrows = math.ceil(n / blocks)
-    height = 1.75 * nrows + 0.9
-    fig, axes = plt.subplots(nrows, k * blocks, figsize=(2.35 * k * blocks, height), squeeze=False)
-    top = {c: max(1e-3, float(np.nanmax(agg[f"iou_{c}"].to_numpy(dtype=float))) if agg[f"iou_{c}"].notna().any() else 1e-3) for c in shown}
-    for i, corr in enumerate(corrs):
-        r, b = i % nrows, i // nrows
-        for j, ch in enumerate(shown):
-            ax = axes[r][k * b + j]
-            for m in models:
-                a = agg[agg["model"] == m]
-                d = a[(a["corruption"] == corr) & a["applicable"]].sort_values("severity")
-                if d.empty or d[f"iou_{ch}"].isna().all():  # a model without this optional channel
-                    continue
-                clean = float(a.loc[a["corruption"] == "clean", f"iou_{ch}"].iloc[0])
-                ax.plot([0, *d["severity"]], [clean, *d[f"iou_{ch}"]], marker="o", ms=3, lw=1.3, color=model_color(m))
-            ax.set_title(f"{corr} · {_heading(ch).lower()}", fontsize=8.5)
-            ax.set_xticks([0, 1, 2, 3], ["clean", "1", "2", "3"], fontsize=7)
-            ax.tick_params(axis="y", labelsize=7)
-            ax.set_xlim(-0.2, 3.2)
-            ax.set_ylim(0, top[ch] * 1.08)
-            ax.grid(alpha=0.3, lw=0.5)
-            if j == 0:
-                ax.set_ylabel("IoU", fontsize=8)
-    for i in range(len(corrs), nrows * blocks):
-        r, b = i % nrows, i // nrows
-        for j in range(k):
-            axes[r][k * b + j].axis("off")
-    handles = [Line2D([], [], color=model_color(m), marker="o", ms=4, lw=1.5, label=m) for m in models]
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(models), 6), fontsize=9, frameon=False)
-    fig.suptitle(title, fontsize=11)
-    fig.tight_layout(rect=(0, 0.4 / height, 1, 1 - 0.3 / height))
-    return fig
+    columns = [(f"iou_{c}", _heading(c).lower()) for c in shown]
+    return severity_figure(agg, models, title, columns, ylabel="IoU", ylim=iou_limits(agg, [c for c, _ in columns]))
 
 
 # ----------------------------------------------------------------------------------------------- writing
@@ -212,7 +185,7 @@ def _clean_json(v: Any) -> Any:
 
 
 def write_outputs(result) -> list[Path]:
-    """Write the five files of the module docstring into ``result.out_dir`` (and refresh an existing
+    """Write the six files of the module docstring into ``result.out_dir`` (and refresh an existing
     ``report.md``'s Robustness section). Returns the paths (also appended to ``result.files``)."""
     from bevbench.report.figures import save_png
 
@@ -221,10 +194,15 @@ def write_outputs(result) -> list[Path]:
     models = list(result.models)
     agg = aggregate(result.rows)
     summ = summary(agg, models)
+    gains = G.gain_summary(agg, models)
+    for m in models:
+        summ[m].update(gains[m])
     result.aggregate, result.summary = agg, summ
     groups = _groups(summ)
     sh, sr = _summary_rows(summ, groups)
     dh, dr, db = _detail_rows(agg, models)
+    gh, gr = G.summary_rows(gains, groups)
+    gdh, gdr, gdb = G.detail_rows(agg, models)
     rt = result.runtime
     what = (f"Sweep `{result.sweep.parent_name}` (parent run `{result.sweep.parent_id}`), {result.town}, "
             f"{result.frames} frames, seed {result.seed}; {rt['wall_s']:.0f} s wall, {rt['cpu_s']:.0f} s CPU.")
@@ -235,19 +213,30 @@ def write_outputs(result) -> list[Path]:
           "Blind = every camera image black (the model sees only the route raster): not a corruption, left out of the "
           "mRR; its ratio to clean near 1 means the model hardly uses the cameras, and its RRs then say little.",
           "", "## Summary", "", markdown_table(sh, sr),
+          "## Vision gain and the share of it each corruption keeps", "", G.NOTE + " Gain = clean - blind IoU; Kept = the "
+          "mean over corruptions of the mean over severities of the share kept (overall, per channel, per group); Least "
+          "kept = the corruption keeping the least (its mean share over severities).", "", markdown_table(gh, gr),
           "## Mean IoU of the three channels (RR in parentheses)", "",
           "Best model per row in bold; per-channel values and every camera variant in [robustness.csv](robustness.csv).", "",
-          markdown_table(dh, dr, db), "![IoU against severity](robustness.png)", ""]
+          markdown_table(dh, dr, db), "![IoU against severity](robustness.png)", "",
+          "## Share of the mIoU vision gain kept", "",
+          "Best model per row in bold; – = undefined (a blind model, or a vision gain below "
+          f"{G.BLIND_GAIN}); per-channel shares in [robustness.csv](robustness.csv) (`gain_kept_<channel>`).", "",
+          markdown_table(gdh, gdr, gdb), f"![share of the vision gain kept against severity]({G.GAIN_FIGURE})", ""]
     if result.notes:
         md += ["## Notes", "", *[f"- {n}" for n in result.notes], ""]
     tex = latex_table(sh, sr, f"Mean resilience rate per model on {result.town}", f"tab:robustness-summary-{result.town.lower()}")
+    tex += "\n" + latex_table(gh, gr, f"Vision gain (clean - blind IoU) and the mean share of it kept per model on {result.town} "
+                              f"(undefined below a gain of {G.BLIND_GAIN}: blind)", f"tab:robustness-gain-summary-{result.town.lower()}")
     tex += "\n" + latex_table(dh, dr, f"Mean IoU under each corruption on {result.town} (resilience rate in parentheses)",
                               f"tab:robustness-{result.town.lower()}", db)
+    tex += "\n" + latex_table(gdh, gdr, f"Share of the mIoU vision gain kept under each corruption on {result.town}",
+                              f"tab:robustness-gain-{result.town.lower()}", gdb)
     variants = result.rows[result.rows["variant"] != "all"]  # the camera sets of camera-crash / camera-removed
     csv = pd.concat([agg.assign(variant="all"), variants.drop(columns=["run_id"])], ignore_index=True)
     chans = channels_in(agg.columns)
     csv = csv[["model", "group", "corruption", "severity", "variant", "applicable", *[f"iou_{c}" for c in chans],
-               *[f"rr_{c}" for c in chans], "mean_iou", "rr", "variants", "note"]]
+               *[f"rr_{c}" for c in chans], "mean_iou", "rr", *[f"gain_kept_{c}" for c in chans], "gain_kept", "variants", "note"]]
     files = {
         "robustness.md": "\n".join(md) + "\n",
         "robustness.tex": tex,
@@ -258,6 +247,8 @@ def write_outputs(result) -> list[Path]:
         fmt.atomic_write_text(out / name, text)
         paths.append(out / name)
     paths.append(save_png(figure(agg, models, f"{result.town}: IoU against corruption severity ({result.frames} frames)"), out / "robustness.png"))
+    paths.append(save_png(G.figure(agg, models, summ, f"{result.town}: share of the vision gain (clean - blind IoU) kept "
+                                   f"against corruption severity ({result.frames} frames)"), out / G.GAIN_FIGURE))
     meta = {
         "sweep": result.sweep.parent_id, "sweep_name": result.sweep.parent_name, "town": result.town, "frames": result.frames,
         "seed": result.seed, "corruptions": result.selection.corruptions, "severities": result.selection.severities,
@@ -266,7 +257,7 @@ def write_outputs(result) -> list[Path]:
                       for n, c in cat.CATALOGUE.items() if n in result.selection.corruptions},
         "models": models, "summary": summ, "runtime": rt, "notes": result.notes,
         "results": agg.to_dict(orient="records"), "variants": result.rows.to_dict(orient="records"),
-        "files": [*FILES],
+        "files": [*OUTPUT_FILES], "blind_gain_threshold": G.BLIND_GAIN,
     }
     fmt.atomic_write_text(out / "robustness.json", json.dumps(_clean_json(meta), indent=2, sort_keys=True) + "\n")
     paths.append(out / "robustness.json")
@@ -276,8 +267,9 @@ def write_outputs(result) -> list[Path]:
 
 
 def log_to_mlflow(result) -> None:
-    """``{town}-robust/{corruption}-{severity}/iou_<channel>`` (and ``clean``, ``blind``, ``mrr``, ``mrr_<channel>``) on
-    each child run; the files onto the sweep's parent run under ``report/<town>/``."""
+    """``{town}-robust/{corruption}-{severity}/iou_<channel>`` and ``.../gain_kept[_<channel>]`` (and ``clean``,
+    ``blind``, ``mrr``, ``mrr_<channel>``, ``vision_gain[_<channel>]``, ``mean_gain_kept``) on each child run; the files
+    onto the sweep's parent run under ``report/<town>/``."""
     import time
 
     from mlflow.entities import Metric
@@ -292,11 +284,15 @@ def log_to_mlflow(result) -> None:
         for r in a.itertuples(index=False):
             key = cat.split_key(r.corruption, r.severity)
             for c in channels_in(result.aggregate.columns):  # NaN (not logged) for channels the model lacks
-                v = getattr(r, f"iou_{c}")
-                if np.isfinite(v):
-                    metrics.append(Metric(f"{prefix}/{key}/iou_{c}", float(v), now, 0))
+                for name in (f"iou_{c}", f"gain_kept_{c}"):  # the share of the vision gain: NaN for a blind model
+                    v = getattr(r, name)
+                    if np.isfinite(v) and not (name.startswith("gain") and r.corruption in cat.UNGRADED):
+                        metrics.append(Metric(f"{prefix}/{key}/{name}", float(v), now, 0))
+            if np.isfinite(r.gain_kept) and r.corruption not in cat.UNGRADED:
+                metrics.append(Metric(f"{prefix}/{key}/gain_kept", float(r.gain_kept), now, 0))
         s = result.summary[m]
-        for k in ("mrr", "blind_rr", *[f"mrr_{c}" for c in ALL_CHANNELS if f"mrr_{c}" in s]):
+        for k in ("mrr", "blind_rr", *[f"mrr_{c}" for c in ALL_CHANNELS if f"mrr_{c}" in s], "vision_gain", "mean_gain_kept",
+                  *[f"vision_gain_{c}" for c in ALL_CHANNELS if f"vision_gain_{c}" in s]):
             if k in s and np.isfinite(s[k]):
                 metrics.append(Metric(f"{prefix}/{k}", float(s[k]), now, 0))
         for i in range(0, len(metrics), 900):
