@@ -24,11 +24,10 @@ def test_order_study_grid_first_then_registered_models_then_others():
     labels = ["zeta-focal-4cam", "lift-l1-4cam", "unet-focal-3cam", *reversed(T.MODEL_ORDER), "lift-focal-3cam", "cvt-focal-2cam"]
     order = T.order_models(labels)
     assert order[:6] == [f"{e['model']}-{e['loss']}-{e['cameras']}cam" for e in STUDY_GRID] == list(T.MODEL_ORDER)
-    names = registry.names()
-    assert names.index("cvt") < names.index("unet")
-    rest = ["lift-focal-3cam", "lift-l1-4cam", "zeta-focal-4cam"]  # by registration order where registered, then alphabetically
-    rest = sorted(rest, key=lambda m: (0, names.index(m.split("-")[0])) if m.split("-")[0] in names else (1, 0))
-    assert order[6:] == ["cvt-focal-2cam", "unet-focal-3cam", *rest]
+    names = registry.names()  # registration order (tests that re-register a model may move it)
+    rest = ["cvt-focal-2cam", "unet-focal-3cam", "lift-focal-3cam", "lift-l1-4cam", "zeta-focal-4cam"]
+    key = {m: (0, names.index(m.split("-")[0]), m) if m.split("-")[0] in names else (1, 0, m) for m in rest}
+    assert order[6:] == sorted(rest, key=key.get) and order[-1] == "zeta-focal-4cam"  # an unregistered model last
 
 
 def test_latex_escapes_labels_text_and_captions():
