@@ -74,16 +74,16 @@ def test_smoke_report_figures_exist_and_are_not_blank(town02_report):
 def test_inference_grid_agrees_with_evaluation(town02_result, smoke_sweep):
     """The report's own forward pass on the chosen frame gives the evaluation's per-frame IoU (same weights, the
     model's own normalisation), and its blind pass the evaluation's per-frame blind IoU."""
-    from bevbench.report.data import load_sweep, per_frame
+    from bevbench.report.data import load_sweep, per_frame_blind
 
     ours, logged = town02_result.tables["inference_iou"], town02_result.tables["frame"]
     assert list(ours.index) == list(logged.index) == list(MODEL_ORDER)
     pd.testing.assert_frame_equal(ours[list(logged.columns)].astype(float), logged.astype(float), check_names=False, atol=1e-5)
-    pf = per_frame(load_sweep(smoke_sweep["parent"], smoke_sweep["uri"]), "Town02")
+    pf = per_frame_blind(load_sweep(smoke_sweep["parent"], smoke_sweep["uri"]), "Town02")
     pf = pf[(pf["route"] == town02_result.route) & (pf["frame"] == town02_result.frame) & (pf["seed"] == 0)].set_index("label")
     blind = town02_result.tables["inference_blind_iou"]
     for heading, key in (("Road", "road"), ("Trajectory", "route"), ("Lane", "lane")):
-        pd.testing.assert_series_equal(blind[heading].astype(float), pf.loc[blind.index, f"blind_iou_{key}"].astype(float),
+        pd.testing.assert_series_equal(blind[heading].astype(float), pf.loc[blind.index, f"iou_{key}"].astype(float),
                                        check_names=False, atol=1e-5)
 
 

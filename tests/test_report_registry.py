@@ -80,7 +80,7 @@ def test_registered_model_gets_its_rows_vision_gain_and_speed(tiny_report):
     for col in ("Road", "Road blind", "Road vision gain", "Lane vision gain", "Trajectory vision gain"):
         assert iou[col].notna().all(), col
     assert iou["Road vision gain"].to_numpy() == pytest.approx((iou["Road"] - iou["Road blind"]).to_numpy(), abs=1e-6)
-    assert iou["Weights"].str.contains("not logged").all()  # no shared backbone: no weights params logged
+    assert (iou["Weights"] == "no shared backbone").all()  # a model of its own: its runs say so (weights.source)
     md = (out / "iou.md").read_text()
     assert "| tiny-focal-3cam |" in md and "Road vision gain" in md
     eff = pd.read_csv(out / "efficiency.csv").set_index("model")

@@ -148,8 +148,9 @@ def test_evaluate_writes_per_frame_parquet_and_summary(trained, data_dir):
     out = run_mod.evaluate(res["run_id"], data_dir, "Town02", tracking_uri=res["tracking_uri"])
     assert out["routes"] == "Town02:00,01" and out["frames"] == 2 * FRAMES
     df = pd.read_parquet(out["parquet"])
-    blind_cols = tuple(f"blind_iou_{c}" for c in ("road", "lane", "route"))
-    assert tuple(df.columns) == FRAME_COLUMNS + blind_cols and len(df) == 2 * FRAMES  # the blind pass's per frame
+    assert tuple(df.columns) == FRAME_COLUMNS and len(df) == 2 * FRAMES
+    blind = pd.read_parquet(Path(out["parquet"]).with_name("per_frame_blind.parquet"))  # the blind pass, per frame
+    assert tuple(blind.columns) == FRAME_COLUMNS and blind[["town", "route", "frame"]].equals(df[["town", "route", "frame"]])
     assert set(df["town"]) == {"Town02"} and sorted(set(df["route"])) == [0, 1]
     assert set(df["segment"]) == {"straight", "turn", "junction"}
     for name in ("road", "lane", "route"):
@@ -161,7 +162,7 @@ def test_evaluate_writes_per_frame_parquet_and_summary(trained, data_dir):
     assert "test/loss" in run.data.metrics
     arts = {a.path for a in client.list_artifacts(res["run_id"], "eval/test")}
     assert arts == {"eval/test/per_frame.parquet", "eval/test/summary.json", "eval/test/iou_vs_threshold.csv",
-                    "eval/test/iou_vs_threshold_blind.csv"}
+                    "eval/test/per_frame_blind.parquet", "eval/test/iou_vs_threshold_blind.csv"}
     for name in ("road", "lane", "route"):  # the blind baseline beside every IoU, and the gain over it
         for sfx in ("", "_valthr"):
             m = run.data.metrics

@@ -32,12 +32,13 @@ def count_parameters(model: "nn.Module") -> int:
     return int(sum(p.numel() for p in model.parameters()))
 
 
-def build_backbone(name: str = "efficientnet_b4", *, pretrained: str = "none", in_chans: int = 3,
+def build_backbone(name: str = "efficientnet_b4", *, pretrained: str = "none", pretrained_file: str = "", in_chans: int = 3,
                    out_indices: Sequence[int] = (2, 4)) -> "nn.Module":
-    """Truncated timm backbone; see :func:`bevbench.models.backbone.build_backbone`."""
+    """Truncated timm backbone; see :func:`bevbench.models.backbone.build_backbone` (``pretrained_file``: the older
+    keyword for a weights file)."""
     from bevbench.models.backbone import build_backbone as _build
 
-    return _build(name, pretrained=pretrained, in_chans=in_chans, out_indices=out_indices)
+    return _build(name, pretrained=pretrained, pretrained_file=pretrained_file, in_chans=in_chans, out_indices=out_indices)
 
 
 def _check(bev_cfg: Any, n_cameras: int, image_size: tuple[int, int]) -> None:

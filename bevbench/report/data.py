@@ -21,6 +21,9 @@ from bevbench.errors import BevbenchError
 SWEEP_TAG = "bevbench.sweep"
 #: Where a child's per-frame IoU table of one split lives among its artifacts.
 PER_FRAME_ARTIFACT = "eval/{split}/per_frame.parquet"
+#: The same for the evaluation's blind pass (every camera image the normalisation's mean image; runs evaluated
+#: before the blind baseline have none).
+BLIND_PER_FRAME_ARTIFACT = "eval/{split}/per_frame_blind.parquet"
 PER_FRAME_COLUMNS = ("town", "route", "frame", "segment", "iou_road", "iou_lane", "iou_route")
 #: Where a child's dataset-level IoU at each threshold of a fixed grid on one split lives (``bevbench evaluate``).
 THRESHOLD_ARTIFACT = "eval/{split}/iou_vs_threshold.csv"
@@ -211,6 +214,16 @@ def per_frame(sweep: Sweep, split: str, cache_dir: str | Path | None = None) -> 
     Children without the artifact are left out (the report names them). Columns: PER_FRAME_COLUMNS + those.
     """
     out = _stacked(sweep, PER_FRAME_ARTIFACT.format(split=split), PER_FRAME_COLUMNS, pd.read_parquet, cache_dir)
+    if len(out):
+        out["route"] = out["route"].astype(int)
+        out["frame"] = out["frame"].astype(int)
+    return out
+
+
+def per_frame_blind(sweep: Sweep, split: str, cache_dir: str | Path | None = None) -> pd.DataFrame:
+    """Every child's per-frame IoU of the blind pass on ``split`` (artifact :data:`BLIND_PER_FRAME_ARTIFACT`),
+    stacked like :func:`per_frame`; empty for sweeps evaluated before the blind baseline."""
+    out = _stacked(sweep, BLIND_PER_FRAME_ARTIFACT.format(split=split), PER_FRAME_COLUMNS, pd.read_parquet, cache_dir)
     if len(out):
         out["route"] = out["route"].astype(int)
         out["frame"] = out["frame"].astype(int)

@@ -67,6 +67,8 @@ def weights_label(row: pd.Series) -> str:
     backbone = _param(row, "weights.backbone") or _param(row, "model.backbone") or "backbone"
     source, sha = _param(row, "weights.source"), _param(row, "weights.sha256")
     if source:
+        if source == "no shared backbone":  # training.setup.NO_BACKBONE: a model of its own
+            return source
         if source == "none":
             return f"{backbone} random init"
         if source.startswith("imagenet:timm-hub:"):

@@ -23,6 +23,8 @@ from bevbench.training.setup import BEST, seed
 PER_FRAME_FILE, SUMMARY_FILE = "per_frame.parquet", "summary.json"
 #: Per split: dataset-level IoU at each ``train.threshold_grid`` value (columns threshold, road, lane, route).
 CURVE_FILE = "iou_vs_threshold.csv"
+#: The per-frame IoU of the blind pass (same columns as PER_FRAME_FILE).
+BLIND_PER_FRAME_FILE = "per_frame_blind.parquet"
 #: The same for the blind pass (every camera image the normalisation's mean image, the route raster kept).
 BLIND_CURVE_FILE = "iou_vs_threshold_blind.csv"
 #: Once per run, ``eval/threshold_selection.json``: the thresholds selected on the validation routes, and why.
@@ -63,13 +65,13 @@ def evaluate(
     ``checkpoints/`` artifact; ``torch.load(weights_only=True)``), runs the test loop, and writes to the run:
     metrics ``{split}/iou_road|iou_lane|iou_route|loss`` (and ``iou_vehicle`` / ``iou_pedestrian`` when the run's
     ``bev.channels`` has them; dataset level at ``train.threshold``), the per-frame IoU
-    table ``eval/<split>/per_frame.parquet`` (FRAME_COLUMNS, then ``blind_iou_<channel>``; NaN = empty-vs-empty)
-    and ``eval/<split>/summary.json``.
+    table ``eval/<split>/per_frame.parquet`` (FRAME_COLUMNS; NaN = empty-vs-empty) and ``eval/<split>/summary.json``.
 
     The blind baseline: the same pass also runs every batch with every camera image replaced by the mean image of
     the model's normalisation (zeros after normalising), the route raster kept, at the same thresholds:
     ``{split}/blind/iou_<channel>`` and ``{split}/vision_gain/iou_<channel>`` (IoU minus blind IoU), their
-    ``_valthr`` variants, and ``eval/<split>/iou_vs_threshold_blind.csv``. A model whose vision gain is near 0 draws
+    ``_valthr`` variants, ``eval/<split>/per_frame_blind.parquet`` (the blind pass's per-frame IoU, the columns of
+    ``per_frame.parquet``) and ``eval/<split>/iou_vs_threshold_blind.csv``. A model whose vision gain is near 0 draws
     its BEV from the route raster, not from its cameras.
 
     Validation-selected thresholds: the dataset-level IoU at every ``train.threshold_grid`` value is written as
@@ -143,6 +145,10 @@ def evaluate(
     tmp_parquet = out_dir / f".{PER_FRAME_FILE}.tmp"
     df.to_parquet(tmp_parquet, index=False)
     tmp_parquet.replace(parquet)
+    blind_parquet = out_dir / BLIND_PER_FRAME_FILE
+    tmp_parquet = out_dir / f".{BLIND_PER_FRAME_FILE}.tmp"
+    module.blind_frame_table.frame().to_parquet(tmp_parquet, index=False)
+    tmp_parquet.replace(blind_parquet)
     summary_path = out_dir / SUMMARY_FILE
     fmt.atomic_write_json(summary_path, summary)
     curve_csv = out_dir / CURVE_FILE
@@ -154,7 +160,7 @@ def evaluate(
 
     now = int(time.time() * 1000)
     mlflow_client.log_batch(run_id, metrics=[Metric(k, v, now, 0) for k, v in metrics.items()])
-    for path in (parquet, summary_path, curve_csv, blind_csv):
+    for path in (parquet, summary_path, curve_csv, blind_parquet, blind_csv):
         mlflow_client.log_artifact(run_id, str(path), f"eval/{split}")
     mlflow_client.set_tag(run_id, f"eval.{split}.routes", spec)
     return {

@@ -192,31 +192,23 @@ class FrameIoUTable:
         self.channels = tuple(channels)
         self.rows: list[dict[str, Any]] = []
 
-    def add(self, batch: dict[str, Any], ious: torch.Tensor, blind: torch.Tensor | None = None) -> None:
-        """Add a batch's frames: ``ious [B,C]`` from :func:`per_frame_iou`; ids from batch town/route/frame/segment;
-        ``blind [B,C]``: the blind pass's per-frame IoU (columns ``blind_iou_<channel>``), when it ran."""
+    def add(self, batch: dict[str, Any], ious: torch.Tensor) -> None:
+        """Add a batch's frames: ``ious [B,C]`` from :func:`per_frame_iou`; ids from batch town/route/frame/segment."""
         n = ious.shape[0]
         town, route = _as_list(batch["town"], n), _as_list(batch["route"], n)
         frame, segment = _as_list(batch["frame"], n), _as_list(batch["segment"], n)
         values = ious.cpu().numpy()
-        bvalues = None if blind is None else blind.cpu().numpy()
         for i in range(n):
             row = {"town": str(town[i]), "route": int(route[i]), "frame": int(frame[i]), "segment": str(segment[i])}
             row.update({f"iou_{c}": float(values[i, j]) for j, c in enumerate(self.channels)})
-            if bvalues is not None:
-                row.update({f"blind_iou_{c}": float(bvalues[i, j]) for j, c in enumerate(self.channels)})
             self.rows.append(row)
 
     def extend(self, rows: Iterable[dict[str, Any]]) -> None:
         self.rows.extend(rows)
 
     def frame(self) -> pd.DataFrame:
-        """All rows as a DataFrame (columns :func:`frame_columns`, then ``blind_iou_<channel>`` when the blind pass
-        ran), sorted by town, route, frame."""
-        cols = list(frame_columns(self.channels))
-        if self.rows and any(k.startswith("blind_iou_") for k in self.rows[0]):
-            cols += [f"blind_iou_{c}" for c in self.channels]
-        df = pd.DataFrame(self.rows, columns=cols)
+        """All rows as a DataFrame (columns :func:`frame_columns`), sorted by town, route, frame."""
+        df = pd.DataFrame(self.rows, columns=list(frame_columns(self.channels)))
         df = df.astype({"town": str, "route": "int64", "frame": "int64", "segment": str})
         return df.sort_values(["town", "route", "frame"], kind="stable").reset_index(drop=True)
 

@@ -9,7 +9,7 @@ OneCycle schedule stepped every iteration (gradient clipping is the Trainer's ``
 The blind pass (``blind_eval``, on in every evaluation): each test batch also goes through the network with every
 camera image replaced by the mean image of the model's normalisation (all zeros after normalising) and the route
 raster kept, into its own metrics: ``{split}/blind/iou_<channel>`` and ``{split}/vision_gain/iou_<channel>`` (IoU
-minus blind IoU), the blind per-frame IoU (``blind_iou_<channel>`` columns) and the blind IoU-vs-threshold curve.
+minus blind IoU), the blind per-frame IoU (``blind_frame_table``) and the blind IoU-vs-threshold curve.
 A model that scores the same blind has learned a prior from the route raster, not vision.
 
 Levers against that prior (docs/training.md, "Vision levers"; all off by default, as in the study):
@@ -105,8 +105,9 @@ class BevModule(L.LightningModule):
         self.losses = nn.ModuleDict({f"{s}_loss": EpochMean(1 + len(self.channels)) for s in SPLITS})
         #: Metric prefix of test-stage logs (``evaluate(split_name=...)`` sets it; default "test").
         self.eval_split = "test"
-        #: Per-frame IoU rows of the last test run (FRAME_COLUMNS).
+        #: Per-frame IoU rows of the last test run (FRAME_COLUMNS), and of its blind pass (when it ran).
         self.frame_table = FrameIoUTable(self.channels)
+        self.blind_frame_table = FrameIoUTable(self.channels)
         try:
             self.grid_iou = ThresholdGridIoU(self.cfg.train.threshold_grid, len(self.channels))
         except ValueError as exc:
@@ -163,8 +164,8 @@ class BevModule(L.LightningModule):
             blind = torch.sigmoid(self(blind_batch(batch)).float())  # [B,C,h,w]
             self.blind_iou.update(blind, batch["bev"])
             self.blind_grid_iou.update(blind, batch["bev"])
-            blind = per_frame_iou(blind, batch["bev"], self.threshold)  # [B,C]
-        self.frame_table.add(batch, per_frame_iou(probs, batch["bev"], self.threshold), blind)
+            self.blind_frame_table.add(batch, per_frame_iou(blind, batch["bev"], self.threshold))  # [B,C] per frame
+        self.frame_table.add(batch, per_frame_iou(probs, batch["bev"], self.threshold))
         self.grid_iou.update(probs, batch["bev"])
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
@@ -198,6 +199,7 @@ class BevModule(L.LightningModule):
 
     def on_test_epoch_start(self) -> None:
         self.frame_table = FrameIoUTable(self.channels)
+        self.blind_frame_table = FrameIoUTable(self.channels)
         self.iou["test_iou"].reset()
         self.losses["test_loss"].reset()
         self.grid_iou.reset()

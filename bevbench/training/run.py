@@ -33,7 +33,7 @@ from bevbench.training.distributed import (  # noqa: F401  (RUN_FILE_*: re-expor
     RUN_FILE_SLACK_S, RUN_FILE_WAIT_S, attach_run_file, end_process_group, global_rank,
 )
 from bevbench.training.evaluation import (  # noqa: F401  (re-exported: defined here before the split)
-    BLIND_CURVE_FILE, CURVE_FILE, PER_FRAME_FILE, SELECTION_FILE, SUMMARY_FILE, THRESHOLD_PARAMS, evaluate, routes_for, threshold_params,
+    BLIND_CURVE_FILE, BLIND_PER_FRAME_FILE, CURVE_FILE, PER_FRAME_FILE, SELECTION_FILE, SUMMARY_FILE, THRESHOLD_PARAMS, evaluate, routes_for, threshold_params,
 )
 from bevbench.training.setup import (  # noqa: F401  (re-exported: defined here before the split)
     BEST, LAST, PRECISIONS, RUN_FILE, _devices, default_run_name, run_tags, seed, validate_names, validate_precision,
@@ -150,7 +150,7 @@ def train(
 
             mlflow_client.log_batch(run_id, params=[Param(k, v) for k, v in weights.items()])
             sha = weights["weights.sha256"]
-            mlflow_client.set_tag(run_id, "weights", f"{weights['weights.backbone']} {weights['weights.source']}"
+            mlflow_client.set_tag(run_id, "weights", f"{weights['weights.backbone']} {weights['weights.source']}".strip()
                                   + (f" sha256:{sha[:16]}" if sha else ""))
     elif rank == 0:
         mlflow_client.update_run(run_id, status="RUNNING")

@@ -35,6 +35,10 @@ def validate_names(cfg: Config) -> None:
         raise unknown_name("cameras", str(cfg.loader.cameras), [str(k) for k in CAMERA_LAYOUTS])
 
 
+#: ``weights.source`` of a network without the shared backbone.
+NO_BACKBONE = "no shared backbone"
+
+
 def with_normalisation(cfg: Config) -> Config:
     """``cfg`` with ``model.image_mean`` / ``model.image_std`` filled in from its backbone's weights when empty (a
     copy; ``cfg`` itself when they are set): what a run logs, and what its loader, its blind image and its
@@ -53,13 +57,13 @@ def with_normalisation(cfg: Config) -> Config:
 
 def weights_record(net) -> dict[str, str]:
     """The params of a network's backbone weights: ``weights.backbone``, ``weights.source`` (``none``,
-    ``imagenet:<package>==<version>``, ``imagenet:timm-hub:<id>``, ``file:<path>``), ``weights.sha256``; empty for a
-    network without the shared backbone (a test's tiny model)."""
+    ``imagenet:<package>==<version>``, ``imagenet:timm-hub:<id>``, ``file:<path>``; :data:`NO_BACKBONE` for a network
+    without the shared backbone, e.g. a test's tiny model), ``weights.sha256``."""
     from bevbench.training.module import backbones
 
     found = [b.weights for b in backbones(net) if getattr(b, "weights", None) is not None]
-    if not found:
-        return {}
+    if not found:  # a model of its own without the shared backbone (e.g. a test's tiny model): say so
+        return {"weights.backbone": "", "weights.source": NO_BACKBONE, "weights.sha256": ""}
     w = found[0]
     return {"weights.backbone": str(w.backbone), "weights.source": str(w.source), "weights.sha256": str(w.sha256 or "")}
 
