@@ -42,7 +42,12 @@ def _heading(c: str) -> str:
     return HEADINGS.get(c) or EXTRA_HEADINGS[c]
 
 
-FILES = ("robustness.md", "robustness.tex", "robustness.csv", "robustness.png", "robustness.json")
+FILES = ("robustness.md", "robustness.tex", "robustness.csv", "robustness.png", "robustness.json")  # + robustness_gain.png (robustness.outputs.OUTPUT_FILES)
+#: Under the summary table when it has the vision-gain columns (bevbench.robustness.gain computes them).
+GAIN_NOTE = ("Gain mIoU = clean minus blind mIoU (every camera image the normalisation's mean image, the route raster "
+             "kept); Kept mIoU = the mean share of that gain the corruptions keep, (IoU_c - IoU_blind) / (IoU_clean - "
+             "IoU_blind), undefined below a gain of 0.01. A model marked (blind) draws its BEV from the route raster: its "
+             "resilience rates near 1.00 mean blind, not robust.")
 START, END = "<!-- robustness:start -->", "<!-- robustness:end -->"
 
 
@@ -54,12 +59,16 @@ def _summary_rows(summ: dict[str, dict[str, Any]], groups: list[str]) -> tuple[l
     extra = [c for c in EXTRA_HEADINGS if any(f"mrr_{c}" in s for s in summ.values())]
     shown = [*HEADINGS, *extra]
     blind = any("blind_mean_iou" in s for s in summ.values())
-    head = ["Model", "Clean mIoU", *(["Blind mIoU (ratio)"] if blind else []), *[f"mRR {_heading(c)}" for c in shown], "mRR",
-            *[f"mRR {g}" for g in groups], "Worst corruption"]
+    gain = any("vision_gain" in s for s in summ.values())
+    head = ["Model", "Clean mIoU", *(["Blind mIoU (ratio)"] if blind else []), *(["Gain mIoU", "Kept mIoU"] if gain else []),
+            *[f"mRR {_heading(c)}" for c in shown], "mRR", *[f"mRR {g}" for g in groups], "Worst corruption"]
     rows = []
     for m, s in summ.items():
         worst = f"{s['worst']} ({_f(s['worst_rr'], 2)})" if s["worst"] else "–"
         cells = [f"{_f(s.get('blind_mean_iou', math.nan))} ({_f(s.get('blind_rr', math.nan), 2)})"] if blind else []
+        if gain:  # the vision gain (clean - blind mIoU) and the share of it the corruptions keep on average
+            g = f"{s.get('vision_gain', math.nan):+.3f}" if np.isfinite(s.get("vision_gain", math.nan)) else "–"
+            cells += [g + (" (blind)" if s.get("blind_model") else ""), _f(s.get("mean_gain_kept", math.nan), 2)]
         rows.append([m, _f(s["clean_mean_iou"]), *cells, *[_f(s.get(f"mrr_{c}", math.nan)) for c in shown], _f(s["mrr"]),
                      *[_f(s[f"mrr_{g}"]) for g in groups], worst])
     return head, rows
@@ -93,9 +102,13 @@ def report_section(out_dir: str | Path) -> list[str]:
             f"Every model under {len(meta['corruptions'])} test-time corruptions at severities "
             f"{', '.join(map(str, meta['severities']))} on {meta['frames']} frames "
             f"({rt.get('wall_s', float('nan')):.0f} s). Mean resilience rate (mRR: corrupted / clean IoU, mean over "
-            "corruptions of the mean over severities) per channel and group; details in [robustness.md](robustness.md) "
-            "([LaTeX](robustness.tex), [CSV](robustness.csv)).", "",
-            summary_markdown(summ), "![IoU against severity](robustness.png)", "", END, ""]
+            "corruptions of the mean over severities) per channel and group, beside the blind reference (every camera "
+            "image the normalisation's mean image) and the share of the vision gain each model keeps; details in "
+            "[robustness.md](robustness.md) ([LaTeX](robustness.tex), [CSV](robustness.csv)).", "",
+            summary_markdown(summ), *([GAIN_NOTE, ""] if any("vision_gain" in s for s in summ.values()) else []),
+            "![IoU against severity](robustness.png)", "",
+            *(["![share of the vision gain kept](robustness_gain.png)", ""] if (Path(out_dir) / "robustness_gain.png").is_file() else []),
+            END, ""]
 
 
 def update_report_md(out_dir: str | Path) -> bool:
