@@ -159,6 +159,7 @@ def test_report_md_gains_a_robustness_section(robust):
     (["--camera", "roof"], "unknown camera 'roof'"),
     (["--scene", "night=/no/such/dir"], "not a bevbench dataset"),
     (["--encoder-batch", "-1"], "--encoder-batch"),
+    (["--models", "vit-l1-4cam"], "models ['vit-l1-4cam'] not in the sweep"),
 ])
 def test_bad_input_is_one_line_and_exit_2(extra, needle, smoke_sweep, tmp_path, capsys):
     argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(tmp_path), "--no-log",
@@ -182,3 +183,13 @@ def test_sweep_without_checkpoints_is_one_line_and_exit_2(smoke_sweep, tmp_path,
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]  # (MLflow logs creating the new store)
     assert len(lines) == 1 and lines[0].startswith("bevbench robustness: error: --sweep: ")
     assert "no checkpoint for any child (cvt-l1-4cam)" in lines[0] and parent.info.run_id in lines[0]
+
+
+def test_models_restricts_the_run_to_those_children(smoke_sweep, tmp_path):
+    out = tmp_path / "two"
+    argv = ["robustness", "--town", "Town02", "--tracking-uri", smoke_sweep["uri"], "--out", str(out), "--no-log",
+            "--corruptions", "camera-crash", "--severities", "1", "--frames", "2", "--workers", "0",
+            "--models", "unet-l1-4cam", "cvt-l1-4cam"]
+    assert main(argv) == 0
+    js = json.loads((out / "robustness.json").read_text())
+    assert list(js["summary"]) == ["cvt-l1-4cam", "unet-l1-4cam"]  # the sweep's order, not the flag's

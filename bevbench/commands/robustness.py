@@ -18,6 +18,8 @@ def register(subparsers) -> None:
     )
     p.add_argument("--town", required=True, help="the evaluated town, e.g. Town02 (all its routes in the dataset)")
     p.add_argument("--sweep", default=None, metavar="RUN_ID", help="parent run id of the sweep (default: the latest sweep)")
+    p.add_argument("--models", nargs="+", default=None, metavar="NAME",
+                   help="only these children of the sweep, by run name (e.g. the study's six of an extended sweep; default: all)")
     p.add_argument("--corruptions", nargs="+", default=None, metavar="NAME", help="corruptions to run (default: all but the scene shifts)")
     p.add_argument("--severities", nargs="+", default=None, metavar="S", help="severities 1..3 (default: 1 2 3)")
     p.add_argument("--frames", type=int, default=0, metavar="N", help="frames evaluated, evenly spaced over the town's routes (default: all)")
@@ -80,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         engine=args.engine,
         encoder_batch=args.encoder_batch,
         accelerator=args.accelerator,
+        models=args.models,
     )
     for model, s in result.summary.items():
         print(f"{model:>16}: clean mIoU {s['clean_mean_iou']:.3f}  mRR {s['mrr']:.3f}  worst {s['worst'] or '-'} ({s['worst_rr']:.2f})")

@@ -50,16 +50,20 @@ class RobustnessResult:
 
 
 # ----------------------------------------------------------------------------------------------- loading
-def load_models(sweep, cache_dir: Path, notes: list[str]) -> list[LoadedModel]:
-    """Every child with a checkpoint, loaded once (eval mode), in the paper's model order then by seed; none at
-    all is a :class:`BevbenchError`."""
+def load_models(sweep, cache_dir: Path, notes: list[str], only: list[str] | None = None) -> list[LoadedModel]:
+    """Every child with a checkpoint (of the run names ``only``, when given), loaded once (eval mode), in the
+    paper's model order then by seed; none at all is a :class:`BevbenchError`, an unknown name too."""
     from bevbench.data.datamodule import camera_names
     from bevbench.report import tables as T
     from bevbench.report.inference import find_checkpoint
     from bevbench.training.module import load_checkpoint
 
+    labels = T.order_models(sweep.runs["label"])
+    unknown = [m for m in (only or []) if m not in labels]
+    if unknown:
+        raise BevbenchError(f"models {unknown} not in the sweep; it has {', '.join(labels)}", field="--models")
     out, missing = [], []
-    for label in T.order_models(sweep.runs["label"]):
+    for label in [m for m in labels if not only or m in only]:
         runs = sweep.runs[sweep.runs["label"] == label].sort_values("seed")
         for _, run in runs.iterrows():  # every child: one per seed (named <label>-s<seed> when there are several)
             name = label if len(runs) == 1 else f"{label}-s{int(run['seed'])}"
@@ -103,6 +107,7 @@ def run_robustness(
     engine: str = "torch",
     encoder_batch: int | None = None,
     accelerator: str = "auto",
+    models: list[str] | None = None,
 ) -> RobustnessResult:
     """Evaluate every child of a sweep (default: the latest) on ``town`` under ``selection``; write the outputs
     (:mod:`bevbench.robustness.outputs`) into ``out`` (default ``reports/<sweep id>/<town>/``) and, unless
@@ -111,7 +116,7 @@ def run_robustness(
     ``precision``, ``engine``, ``encoder_batch`` and ``devices`` are the speed options (module docstring);
     ``accelerator`` auto | cpu | gpu where the forwards run (:mod:`bevbench.robustness.device`; ``devices`` then
     counts GPUs); ``encoder_batch`` None: :data:`~bevbench.robustness.engine.ENCODER_BATCH` images per encoder call
-    on the CPU, the whole batch (0) on a GPU."""
+    on the CPU, the whole batch (0) on a GPU. ``models``: only these children (run names; default all)."""
     from bevbench.report.build import find_data_dir
     from bevbench.report.data import load_sweep
     from bevbench.robustness import outputs
@@ -140,7 +145,7 @@ def run_robustness(
     routes_for(data, town)  # an unknown town fails before the models are loaded
     notes: list[str] = []
     with tempfile.TemporaryDirectory(prefix="bevbench-robust-") as tmp:  # checkpoints: loaded into memory, then removed
-        models = load_models(sweep, Path(tmp), notes)
+        models = load_models(sweep, Path(tmp), notes, only=models)
     load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
     kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision, engine=engine,
                   encoder_batch=encoder_batch)
