@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -144,16 +143,29 @@ def project_to_cameras(points: torch.Tensor, intrinsics: torch.Tensor, extrinsic
     return uv, valid
 
 
-class Plan(NamedTuple):
+@dataclass(eq=False)
+class Plan:
     """Bilinear sampling of the voxels as weighted bags of feature cells (:func:`sampling_plan`)."""
 
     idx: torch.Tensor  # [Q*4] rows of the feature table: (b N + n) Hf Wf + y Wf + x
     w: torch.Tensor  # [Q*4] bilinear weight / number of cameras seeing the voxel (0 for corners off the map)
     offsets: torch.Tensor  # [B*P] start of bag b P + p in idx
-    t_bag: torch.Tensor  # [Q*4] the same entries ordered by table row: their bag (for the backward pass)
-    t_w: torch.Tensor  # [Q*4] their weights
-    t_offsets: torch.Tensor  # [B*N*Hf*Wf] start of each table row's entries in t_bag
     count: torch.Tensor  # [B*P] cameras seeing each voxel
+    rows: int  # B*N*Hf*Wf rows of the feature table
+    _transposed: tuple | None = None
+
+    def transposed(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The same entries by table row, for the backward pass (built on first use, then kept with the plan):
+        their bags [Q*4], weights [Q*4] and the start of each row's entries [rows]."""
+        if self._transposed is None:
+            order = torch.sort(self.idx, stable=True).indices  # [Q*4] entries by table row
+            per_row = torch.bincount(self.idx, minlength=self.rows)  # [rows]
+            t_offsets = torch.zeros_like(per_row)
+            t_offsets[1:] = torch.cumsum(per_row, 0)[:-1]  # [rows]
+            bags = torch.repeat_interleave(torch.arange(self.count.numel(), device=self.idx.device),
+                                           self.count * 4)  # [Q*4] the bag of every entry
+            self._transposed = (bags.index_select(0, order), self.w.index_select(0, order), t_offsets)
+        return self._transposed
 
 
 def sampling_plan(uv: torch.Tensor, valid: torch.Tensor, image_hw: tuple[int, int],
@@ -164,7 +176,8 @@ def sampling_plan(uv: torch.Tensor, valid: torch.Tensor, image_hw: tuple[int, in
     Bag b P + p holds the four corners of every camera that sees point p in sample b, each weighted by its
     bilinear weight / the number of those cameras: summed, it is the mean over the cameras of
     ``grid_sample(bilinear, zeros outside, align_corners=False)`` (corners outside the map weigh 0), and an
-    empty bag is zero. The transposed plan (entries by table row) makes the backward pass one bag sum too."""
+    empty bag is zero. The transposed plan (:meth:`Plan.transposed`, entries by table row) makes the backward pass
+    one bag sum too."""
     H, W = image_hw
     Hf, Wf = feat_hw
     B, P, N = valid.shape
@@ -187,12 +200,7 @@ def sampling_plan(uv: torch.Tensor, valid: torch.Tensor, image_hw: tuple[int, in
     w = w.reshape(-1)  # [Q*4]
     offsets = torch.zeros(B * P, dtype=torch.long, device=uv.device)
     offsets[1:] = torch.cumsum(count * 4, 0)[:-1]  # [B*P]
-    order = torch.sort(idx, stable=True).indices  # [Q*4] entries by table row
-    rows = torch.bincount(idx, minlength=B * N * Hf * Wf)  # [B*N*Hf*Wf] entries per table row
-    t_offsets = torch.zeros_like(rows)
-    t_offsets[1:] = torch.cumsum(rows, 0)[:-1]  # [B*N*Hf*Wf]
-    t_bag = bag.repeat_interleave(4).index_select(0, order)  # [Q*4]
-    return Plan(idx, w, offsets, t_bag, w.index_select(0, order), t_offsets, count)
+    return Plan(idx, w, offsets, count, B * N * Hf * Wf)
 
 
 class _BagSample(torch.autograd.Function):
@@ -207,9 +215,8 @@ class _BagSample(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        plan = ctx.plan
-        g = F.embedding_bag(plan.t_bag, grad.contiguous(), plan.t_offsets, mode="sum",
-                            per_sample_weights=plan.t_w.to(grad.dtype))  # [R,C]
+        bags, w, offsets = ctx.plan.transposed()  # [Q*4], [Q*4], [R]
+        g = F.embedding_bag(bags, grad.contiguous(), offsets, mode="sum", per_sample_weights=w.to(grad.dtype))  # [R,C]
         return g, None
 
 
