@@ -259,6 +259,19 @@ def test_route_prior_starts_as_the_route_logit(net4):
         assert not torch.equal(no_prior(batch)[:, 2], no_prior(other)[:, 2])
 
 
+def test_route_join_off_keeps_the_raster_out_of_the_other_channels():
+    """route_join=False: the raster reaches the route logit only (its prior); road and lane see the images alone."""
+    net = tiny(4, route_join=False)
+    batch = make_batch(4)
+    other = dict(batch, trajectory=torch.roll(batch["trajectory"], 5, -1))
+    with torch.no_grad():
+        y, y2 = net(batch), net(other)
+    assert torch.equal(y[:, :2], y2[:, :2]) and not torch.equal(y[:, 2], y2[:, 2])
+    joined = tiny(4)
+    with torch.no_grad():
+        assert not torch.equal(joined(batch)[:, 0], joined(other)[:, 0])
+
+
 def test_parameter_counts():
     """The tiny net is small and the backbone is truncated (taps (3, 4): blocks 0-3 of Lite0 only); the quick-scale
     options are about a million parameters, the paper-scale defaults a few million."""

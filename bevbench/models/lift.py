@@ -84,6 +84,7 @@ class LiftConfig:
     bev_blocks: list[int] = field(default_factory=lambda: [2, 2, 2])
     route_channels: int = 32  # width of the route prior's features joined in BEV
     route_prior: bool = True  # the route logit = the prior's logit from the raster + the vision correction
+    route_join: bool = True  # also join the route prior's features in BEV (False: road, lane, ... see images only)
     visibility: bool = True  # join the fraction of height levels some camera sees, per BEV cell
     sampler: str = "bag"  # "bag" (only the pairs a camera sees) | "grid_sample" (reference, every voxel x camera)
 
@@ -316,7 +317,7 @@ class LiftNet(nn.Module):
                  taps=(3, 4), image_height: int = 0, image_width: int = 0, feat_channels: int = 64,
                  voxel_stride: int = 2, z_min: float = -0.25, z_max: float = 2.75, z_levels: int = 8,
                  bev_channels=(64, 128, 256), bev_blocks=(2, 2, 2), route_channels: int = 32,
-                 route_prior: bool = True, visibility: bool = True, sampler: str = "bag"):
+                 route_prior: bool = True, route_join: bool = True, visibility: bool = True, sampler: str = "bag"):
         super().__init__()
         self.grid, self.image_hw = grid, tuple(int(v) for v in image_hw)
         self.camera_names = tuple(camera_names)
@@ -336,7 +337,9 @@ class LiftNet(nn.Module):
         self.route = RoutePrior(self.voxel_hw, route_channels)
         if not bev_channels or len(bev_channels) != len(bev_blocks):
             raise ValueError(f"bev_channels {bev_channels} and bev_blocks {bev_blocks} need one entry per level")
-        self.compress = Join([feat_channels * self.z_levels, route_channels + int(self.visibility)], bev_channels[0])
+        self.route_join = bool(route_join)
+        side_ch = route_channels * self.route_join + int(self.visibility)
+        self.compress = Join([feat_channels * self.z_levels] + ([side_ch] if side_ch else []), bev_channels[0])
         self.bev = BevNet(list(bev_channels), list(bev_blocks))
         self.head = nn.Conv2d(bev_channels[0], self.out_channels, 1)
         if self.route_prior:
@@ -430,8 +433,8 @@ class LiftNet(nn.Module):
         feats = feats.reshape(B, N, *feats.shape[1:])  # [B,N,C_f,Hf,Wf]
         lifted, vis = self.lift(feats, K, E, (H, W))  # [B,C_f*Z,hv,wv], [B,1,hv,wv]
         prior, route = self.route(batch["trajectory"].to(lifted.dtype))  # [B,1,hv,wv], [B,R,hv,wv]
-        side = torch.cat([route, vis.to(route.dtype)], 1) if self.visibility else route  # [B,R(+1),hv,wv]
-        x = self.bev(self.compress([lifted, side]))  # [B,D,hv,wv]
+        side = ([route] if self.route_join else []) + ([vis.to(route.dtype)] if self.visibility else [])
+        x = self.bev(self.compress([lifted] + ([torch.cat(side, 1)] if side else [])))  # [B,D,hv,wv]
         y = self.head(x)  # [B,C,hv,wv]
         if self.route_prior:
             y = torch.cat([y[:, :ROUTE_CHANNEL], y[:, ROUTE_CHANNEL:ROUTE_CHANNEL + 1] + prior,
@@ -484,5 +487,6 @@ def build_lift(spec: BuildSpec) -> nn.Module:
                    voxel_stride=int(opt.voxel_stride), z_min=float(opt.z_min), z_max=float(opt.z_max),
                    z_levels=int(opt.z_levels), bev_channels=tuple(int(c) for c in opt.bev_channels),
                    bev_blocks=tuple(int(n) for n in opt.bev_blocks), route_channels=int(opt.route_channels),
-                   route_prior=bool(opt.route_prior), visibility=bool(opt.visibility), sampler=str(opt.sampler))
+                   route_prior=bool(opt.route_prior), route_join=bool(opt.route_join),
+                   visibility=bool(opt.visibility), sampler=str(opt.sampler))
 
