@@ -77,7 +77,7 @@ def test_cli_errors_are_one_line(smoke_data, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["train", "--model", "vit", "--preset", "smoke", "--data", str(smoke_data)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "unknown model 'vit'; valid: cvt, unet" in err
+    assert err.count("\n") == 0 and "unknown model 'vit'; valid: cvt, lift, unet" in err  # the registry's models, sorted
     assert main(["train", "--loss", "dice", "--preset", "smoke", "--data", str(smoke_data)]) == 2
     assert "valid: focal, l1" in capsys.readouterr().err
     assert main(["train", "--preset", "tiny", "--data", str(smoke_data)]) == 2

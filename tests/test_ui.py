@@ -160,8 +160,9 @@ def test_supervisor_ends_orphans_and_sigterm_ignorers_after_sigint_then_sigterm(
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:  # supervisor, child, stubborn, orphan; each below in its own group
             tree = _tree(sup.pid)
-            # a forked child shows up before its setsid (start_new_session runs it between fork and exec)
-            if len(tree) >= 4 and len(_groups(tree[1:])) == 3:
+            # a forked child shows up before its setsid (start_new_session runs it between fork and exec), and the
+            # orphan's parent is still alive (a 5th process) until it exits: wait for exactly the four that stay
+            if len(tree) == 4 and len(_groups(tree[1:])) == 3:
                 break
             time.sleep(0.1)
         tree = _tree(sup.pid)

@@ -98,6 +98,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "model.cvt.decoder_channels": [32, 16, 16],  # 24 -> 192 = the study's BEV grid
         "model.unet.input_height": 128,
         "model.unet.input_width": 128,
+        # the lifting model at CPU scale (docs/models.md, Lift): 200 x 112 into the backbone like the fast CVT,
+        # 48 feature channels, six heights to 2.5 m, a lighter BEV U-Net (0.73 M parameters, 2.0 GFLOPs)
+        "model.lift.image_height": 112,
+        "model.lift.image_width": 200,
+        "model.lift.feat_channels": 48,
+        "model.lift.z_max": 2.5,
+        "model.lift.z_levels": 6,
+        "model.lift.bev_channels": [32, 64, 96],
+        "model.lift.bev_blocks": [1, 1, 2],
+        "model.lift.route_channels": 16,
     },
     "smoke": {
         "generate.train": "Town01:01-02",
@@ -129,5 +139,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "model.unet.input_height": 64,
         "model.unet.input_width": 64,
         "model.unet.decoder_channels": [64, 32, 16, 16, 8],
+        "model.lift.feat_channels": 16,
+        "model.lift.z_levels": 4,
+        "model.lift.bev_channels": [16, 32],
+        "model.lift.bev_blocks": [1, 1],
+        "model.lift.route_channels": 8,
     },
 }

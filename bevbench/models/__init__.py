@@ -25,6 +25,7 @@ def register_builtin_models() -> None:
     """Import the built-in model files: each one's ``@register_model`` runs on import (one line per model)."""
     from bevbench.models import cvt  # noqa: F401  Cross-View Transformer (the study)
     from bevbench.models import unet  # noqa: F401  UNet baseline (the study)
+    from bevbench.models import lift  # noqa: F401  Simple-BEV-style lifting with the calibration (beyond the study)
 
 
 def count_parameters(model: "nn.Module") -> int:
