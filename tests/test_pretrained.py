@@ -231,6 +231,9 @@ def test_mapping_checks_roles_in_order():
 
 @pytest.mark.parametrize("lite", ["tf_efficientnet_lite1", "tf_efficientnet_lite2"])
 def test_lite1_lite2_map_one_to_one(lite):
+    # Lite1 / Lite2 are the optional bevbench[lite] extra, not in the README's install: skip when absent
+    # (test_missing_wheel_names_pip_package covers the error a user without them gets).
+    pytest.importorskip(PACKAGED[lite].module)
     w = resolve_weights(lite, "imagenet")
     model = timm.create_model(lite)
     assert check_state_dict(w.state_dict(), model).keys() == model.state_dict().keys()
