@@ -12,7 +12,7 @@ def register(subparsers) -> None:
         help="generate a dataset of the embedded towns, run the sweep, write the Town01/Town02 reports",
         description="The main job in one command: `generate` (embedded procedural Town01/Town02), `sweep` (the "
         "study's six models under MLflow) and `report` for Town01 and Town02. Every step resumes: rerun the same "
-        "command after a kill. Default preset `quick` is the CPU demo (about 50 minutes on 2 cores); `smoke` "
+        "command after a kill. Default preset `quick` is the CPU demo (about 20 minutes on 2 cores); `smoke` "
         "finishes in a few minutes; `paper` is the full protocol for a GPU.",
     )
     p.add_argument("--preset", default="quick", help="smoke | quick | paper (default quick)")

@@ -150,7 +150,8 @@ class Instance:
 
 CLEAN = Instance("clean", 0)
 #: The blind reference, evaluated for every model in every run (not a corruption: no severities, left out of the
-#: mRR and the worst corruption): every camera image black, so the model sees only the route raster (and K, E).
+#: mRR and the worst corruption): every camera image the mean image of the model's normalisation (zeros after
+#: normalising, as ``evaluate``'s blind pass), so the model sees only the route raster (and K, E).
 #: Its IoU is what a model scores without looking at the cameras; a clean score close to it means the model
 #: hardly uses them, and its resilience rates then say little about robustness.
 BLIND = Instance(BLIND_NAME, 0)

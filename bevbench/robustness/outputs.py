@@ -210,7 +210,8 @@ def write_outputs(result) -> list[Path]:
           "Resilience rate (RR) = IoU under the corruption / clean IoU on the same frames; mRR = mean over corruptions "
           "of the mean over severities (overall: mean of the study's three channels road, lane, route; vehicle / pedestrian "
           "columns only for the models trained with them). n/a = not applicable, left out of the means. "
-          "Blind = every camera image black (the model sees only the route raster): not a corruption, left out of the "
+          "Blind = every camera image the mean image of the model's normalisation, as in `bevbench evaluate`'s blind "
+          "pass (the model sees only the route raster; camera-crash stays black): not a corruption, left out of the "
           "mRR; its ratio to clean near 1 means the model hardly uses the cameras, and its RRs then say little.",
           "", "## Summary", "", markdown_table(sh, sr),
           "## Vision gain and the share of it each corruption keeps", "", G.NOTE + " Gain = clean - blind IoU; Kept = the "
