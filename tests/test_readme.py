@@ -85,6 +85,11 @@ def test_presets_table_matches_the_config(preset):
         assert (int(m.group(1)), int(m.group(2))) == size, training
     if m := re.search(r"(\d+)-(\d+)-(\d+) decoder", training):
         assert [int(v) for v in m.groups()] == list(value(cfg, "model.cvt.decoder_channels", "model.decoder_channels")), training
+    if m := re.search(r"backbone `(\w+)` with ImageNet weights|`(\w+)` with ImageNet weights", training):
+        assert (m.group(1) or m.group(2)) == cfg.model.backbone and cfg.model.pretrained == "imagenet", training
+        checked.append("weights")
+    else:
+        assert cfg.model.pretrained == "none", f"README's {preset} row names no weights: {cfg.model.pretrained}"
     assert {"frames", "bev"} <= set(checked) and {"steps", "epochs"} & set(checked), (preset, checked)
 
 
@@ -111,7 +116,7 @@ def test_quick_demo_frames_and_traffic_variant():
     quick = resolve("quick")
     g = quick.generate
     assert _num(find(r"about \d+ minutes to generate ([\d,]+) frames").group(1)) == g.frames_train + g.frames_val + g.frames_test
-    assert int(find(r"A quick CVT \(focal, 4 cameras, (\d+) steps").group(1)) == quick.train.max_steps
+    assert int(find(r"lift-focal-4cam`, (\d+)\s+steps each").group(1)) == quick.train.max_steps
     m = find(r"--set generate.variant=traffic [^#\n]*# (\d+) vehicles \+ (\d+) pedestrians per km, (\d+) channels")
     traffic = resolve("quick", {"generate.variant": "traffic"})
     assert (float(m.group(1)), float(m.group(2)), int(m.group(3))) == (
