@@ -12,13 +12,16 @@ COMMANDS = ("check-data", "demo", "evaluate", "generate", "models", "record", "r
             "ui", "weights")
 
 
-def test_help_lists_every_subcommand():
+def test_help_lists_every_subcommand(capsys):
+    # the console entry point once in a fresh interpreter, then each subcommand's help in this one (a subprocess
+    # per subcommand cost 30 s of imports for the same parsers)
     out = subprocess.run([sys.executable, "-m", "bevbench.cli", "--help"], capture_output=True, text=True, check=True).stdout
     for name in COMMANDS:
         assert name in out, name
     for name in COMMANDS:
-        sub = subprocess.run([sys.executable, "-m", "bevbench.cli", name, "--help"], capture_output=True, text=True)
-        assert sub.returncode == 0 and "usage:" in sub.stdout, name
+        with pytest.raises(SystemExit) as exc:
+            main([name, "--help"])
+        assert exc.value.code == 0 and "usage:" in capsys.readouterr().out, name
 
 
 def test_unknown_preset_is_one_line_exit_2(tmp_path, capsys):

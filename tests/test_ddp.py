@@ -108,7 +108,8 @@ def test_ddp_sweep_sigkill_launcher_then_rerun_resumes(tmp_path, ddp_data):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     argv = [sys.executable, str(entry), "sweep", "--preset", "smoke", "--data", str(ddp_data), "--only", "cvt-l1-4cam",
             *DDP, "--tracking-uri", uri, "--runs-dir", str(tmp_path / "runs"),
-            "--set", "train.epochs=10", "train.max_steps=3", "train.log_images=false", "loader.train=Town01:01-02"]
+            "--set", "train.epochs=10", "train.max_steps=3", "train.log_images=false", "loader.train=Town01:01-02",
+            "model.backbone=tf_efficientnet_lite0"]  # kill / resume mechanics: the lighter backbone, 3x faster steps
     proc = subprocess.Popen(argv, env=_env(tmp_path / "rc1"), cwd=tmp_path, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     pattern = str(tmp_path / "runs" / "sweeps" / "*" / "seed-0" / "cvt-l1-4cam" / "last.ckpt")

@@ -47,7 +47,7 @@ def test_dataset_iou_is_pooled_over_batches():
 def test_dataset_iou_equals_torchmetrics_jaccard_to_the_bit():
     from torchmetrics.classification import MultilabelJaccardIndex
 
-    ref = MultilabelJaccardIndex(num_labels=3, average=None, threshold=0.4)
+    ref = MultilabelJaccardIndex(num_labels=3, average=None, threshold=0.4, validate_args=False)  # same maths, 2.5x faster
     metric = BevIoU(0.4)
     g = torch.Generator().manual_seed(5)
     for _ in range(3):  # counts past 2^24 per channel: float32 rounding has to match too

@@ -136,7 +136,8 @@ def test_two_workers_one_server_kill_one_rerun_then_report(mlflow_server, tmp_pa
         return [sys.executable, "-m", "bevbench.cli", "sweep", "--preset", "smoke", "--data", str(data),
                 "--only", *HALVES[i], "--runs-dir", str(tmp_path / f"machine-{i}"), "--accelerator", "cpu",
                 "--devices", "1", "--set", "train.max_steps=2", "train.epochs=10", "train.log_images=false",
-                "loader.train=Town01:01"]  # 1 step per epoch: last.ckpt after step 1 of 2
+                "loader.train=Town01:01",  # 1 step per epoch: last.ckpt after step 1 of 2
+                "model.backbone=tf_efficientnet_lite0"]  # sharing / resume mechanics: the lighter backbone, faster steps
 
     t0 = time.perf_counter()
     logs = [open(tmp_path / f"worker-{i}.log", "w") for i in (0, 1)]

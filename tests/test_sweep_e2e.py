@@ -75,7 +75,8 @@ def test_sigkill_real_sweep_midway_then_rerun_equals_uninterrupted(tmp_path):
         return [sys.executable, "-m", "bevbench.cli", "sweep", "--preset", "smoke", "--data", str(data), "--only", "cvt-l1-4cam",
                 "--tracking-uri", f"sqlite:///{tmp_path / name}.db", "--runs-dir", str(tmp_path / name),
                 "--accelerator", "cpu", "--devices", "1",
-                "--set", "train.max_steps=8", "train.log_images=false", "loader.train=Town01:01-02"]  # 2 steps/epoch
+                "--set", "train.max_steps=8", "train.log_images=false", "loader.train=Town01:01-02",  # 2 steps/epoch
+                "model.backbone=tf_efficientnet_lite0"]  # kill / resume mechanics: the lighter backbone, 3x faster steps
 
     env = {**os.environ, "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}
     proc = subprocess.Popen(argv("killed"), env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -106,7 +106,7 @@ def test_ui_idles_below_5_percent_of_a_core_without_job_runners(ui):
     assert not any("huey" in n or "_job_runner" in n for n in names), names  # MLflow's job execution is off
     cpu = lambda: sum(sum(p.cpu_times()[:2]) for p in tree)  # noqa: E731 (user + system seconds of the tree)
     c0, t0 = cpu(), time.monotonic()
-    time.sleep(20)
+    time.sleep(10)
     share = (cpu() - c0) / (time.monotonic() - t0)
     assert share < 0.05, f"idle UI used {share:.1%} of a core ({len(tree)} processes)"
 
