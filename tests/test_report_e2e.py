@@ -44,7 +44,7 @@ def test_smoke_report_tables_have_six_rows_with_numbers(town02_report):
     assert md[0] == ("| Model | Road | Trajectory | Lane | Road Δ | Trajectory Δ | Lane Δ | Road vision gain | Trajectory vision gain | "
                      "Lane vision gain | Weights |") and sum("**" in line for line in md[2:]) >= 3
     tex = (out / "iou.tex").read_text()
-    assert tex.count(r"\\") == 13 and r"\toprule" in tex and r"\bottomrule" in tex and r"efficientnet\_b4 random init" in tex
+    assert tex.count(r"\\") == 13 and r"\toprule" in tex and r"\bottomrule" in tex and r"tf\_efficientnet\_lite0 random init" in tex
     frame = pd.read_csv(out / "frame.csv")
     assert len(frame) == 6
     eff = pd.read_csv(out / "efficiency.csv")

@@ -73,9 +73,13 @@ def test_renormalise_is_the_other_normalisation_to_float_rounding():
     assert renormalise(a, IMAGENET, IMAGENET) is a
 
 
+#: these tests need a model with ImageNet statistics beside Lite ones: the smoke preset's backbone is Lite0, so B4
+B4 = {"model.backbone": "efficientnet_b4"}
+
+
 def _module(name: str = "cvt") -> BevModule:
     torch.manual_seed(0)
-    return BevModule(resolve("smoke", {"model.name": name, "loader.cameras": 4}).to_dict()).eval()
+    return BevModule(resolve("smoke", {"model.name": name, "loader.cameras": 4, **B4}).to_dict()).eval()
 
 
 def test_each_model_gets_its_own_normalisation_in_its_batch():
@@ -83,7 +87,7 @@ def test_each_model_gets_its_own_normalisation_in_its_batch():
     models = [LoadedModel("a", "r", base, CAMS, 0.5, index=[0, 1, 2, 3]),
               LoadedModel("b", "r", base, CAMS[1:3], 0.5, index=[1, 2], norm=LITE),
               LoadedModel("c", "r", base, CAMS, 0.5, index=[0, 1, 2, 3], norm=LITE)]
-    assert models[0].norm == IMAGENET  # from its config: smoke = efficientnet_b4, ImageNet statistics
+    assert models[0].norm == IMAGENET  # from its config: efficientnet_b4, ImageNet statistics
     assert loader_normalisation(models) == LITE  # the most common one
     assert loader_normalisation(models[:1]) == IMAGENET
     raw = _raw()
@@ -153,7 +157,7 @@ def test_any_network_with_encode_images_gets_the_feature_cache(tmp_path, one_tor
     from bevbench.robustness.ops import apply_instance
     from bevbench.training.metrics import BevIoU
 
-    cfg = resolve("smoke")
+    cfg = resolve("smoke", B4)  # ImageNet statistics, as finalize_batch's default below
     data = write_synthetic_dataset(tmp_path / "data", [("Town02", 0)], 3, rig=cfg.rig, bev=cfg.bev)
     torch.manual_seed(0)
     module = BevModule(cfg.to_dict(), net=PerImageNet((cfg.bev.height, cfg.bev.width))).eval()

@@ -66,10 +66,12 @@ def test_blind_reference_row_is_reported_and_left_out_of_the_mrr(robust):
         s = js["summary"][m]
         blind = agg[(agg["model"] == m) & (agg["corruption"] == "blind")].iloc[0]
         assert blind["group"] == "reference" and int(blind["variants"]) == 1
-        assert abs(s["blind_mean_iou"] - float(blind["mean_iou"])) < 1e-9 and abs(s["blind_rr"] - float(blind["rr"])) < 1e-9
+        rr = float(blind["rr"])  # NaN (None in the JSON) where a random smoke model's clean IoU is 0
+        assert abs(s["blind_mean_iou"] - float(blind["mean_iou"])) < 1e-9
+        assert (s["blind_rr"] is None and rr != rr) or abs(s["blind_rr"] - rr) < 1e-9, (m, s["blind_rr"], rr)
         cor = agg[(agg["model"] == m) & ~agg["corruption"].isin(["clean", "blind"]) & agg["applicable"]]
         mrr = cor.groupby("corruption")["rr"].mean().mean()  # over the catalogue's corruptions only
-        assert abs(s["mrr"] - mrr) < 1e-9 and s["worst"] != "blind"
+        assert ((s["mrr"] is None and mrr != mrr) or abs(s["mrr"] - mrr) < 1e-9) and s["worst"] != "blind", (m, s["mrr"], mrr)
     md = (robust / "robustness.md").read_text()
     assert "Blind mIoU (ratio)" in md and "| blind | – |" in md
 

@@ -38,11 +38,11 @@ def test_folded_model_gives_the_same_logits(name, one_torch_thread):
     batch = synthetic_batch(resolve("smoke"), 4, 2, seed=1)
     folded = copy.deepcopy(module)
     n = fold_batchnorm(folded)
-    assert n > 50  # every conv -> BN pair of the EfficientNet and the decoder
+    assert n > 30  # every conv -> BN pair of the EfficientNet (Lite0 at smoke) and the decoder
     encoder = folded.net.backbone if name == "cvt" else folded.net.encoder
     assert not [m for m in encoder.modules() if isinstance(m, torch.nn.BatchNorm2d)]  # none left in the EfficientNet
-    acts = [m for m in encoder.modules() if isinstance(m, torch.nn.SiLU)]
-    assert acts  # timm's BatchNormAct2d: the activation is kept
+    acts = [m for m in encoder.modules() if isinstance(m, (torch.nn.SiLU, torch.nn.ReLU6))]
+    assert acts  # timm's BatchNormAct2d: the activation (Lite0's ReLU6) is kept
     with torch.inference_mode():
         ref, out = module(batch), folded(batch)  # [B,3,h,w] logits
     assert ref.shape == out.shape

@@ -107,7 +107,7 @@ def test_train_writes_run_folder_and_checkpoints(trained):
     state = json.loads((run_dir / "run.json").read_text())
     assert state["run_id"] == res["run_id"]
     logged = run_mod.with_normalisation(cfg)  # the run fills in its images' normalisation (the weights')
-    assert cfg.model.image_mean == [] and logged.model.image_mean == [0.485, 0.456, 0.406]  # B4: ImageNet's
+    assert cfg.model.image_mean == [] and logged.model.image_mean == [0.5, 0.5, 0.5]  # Lite0 (smoke): its pretrained_cfg
     assert json.loads((run_dir / "config.json").read_text()) == logged.to_dict()
     for key in ("best_checkpoint", "last_checkpoint"):
         ckpt = torch.load(res[key], map_location="cpu", weights_only=True)  # must not need pickled objects

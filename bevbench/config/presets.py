@@ -131,6 +131,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train.epochs": 1,
         "train.max_steps": 4,
         "model.pretrained": "none",  # random weights: the tests' tiny models learn nothing either way
+        # the tests' backbone: Lite0 trains a smoke step 3-6x faster than B4 (CVT 0.20 vs 0.61 s, UNet 0.08 vs
+        # 0.51 s, one thread) and builds in 0.1 s instead of 1.7; tests that need B4 name it
+        "model.backbone": "tf_efficientnet_lite0",
         "model.cvt.dim": 32,
         "model.cvt.heads": 2,
         "model.cvt.bev_query": 12,
