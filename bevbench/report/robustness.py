@@ -42,7 +42,8 @@ def _heading(c: str) -> str:
     return HEADINGS.get(c) or EXTRA_HEADINGS[c]
 
 
-FILES = ("robustness.md", "robustness.tex", "robustness.csv", "robustness.png", "robustness.json")  # + robustness_gain.png (robustness.outputs.OUTPUT_FILES)
+FILES = ("robustness.md", "robustness.tex", "robustness.csv", "robustness.png", "robustness.json")
+GAIN_FIGURE = "robustness_gain.png"  # written beside FILES by bevbench.robustness (outputs.OUTPUT_FILES)
 #: Under the summary table when it has the vision-gain columns (bevbench.robustness.gain computes them).
 GAIN_NOTE = ("Gain mIoU = clean minus blind mIoU (every camera image the normalisation's mean image, the route raster "
              "kept); Kept mIoU = the mean share of that gain the corruptions keep, (IoU_c - IoU_blind) / (IoU_clean - "
@@ -55,11 +56,16 @@ def _f(v: float, digits: int = 3) -> str:
     return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
+def has_gain(summ: dict[str, dict[str, Any]]) -> bool:
+    """Whether the summary carries the vision-gain columns (runs before the blind reference do not)."""
+    return any("vision_gain" in s for s in summ.values())
+
+
 def _summary_rows(summ: dict[str, dict[str, Any]], groups: list[str]) -> tuple[list[str], list[list[str]]]:
     extra = [c for c in EXTRA_HEADINGS if any(f"mrr_{c}" in s for s in summ.values())]
     shown = [*HEADINGS, *extra]
     blind = any("blind_mean_iou" in s for s in summ.values())
-    gain = any("vision_gain" in s for s in summ.values())
+    gain = has_gain(summ)
     head = ["Model", "Clean mIoU", *(["Blind mIoU (ratio)"] if blind else []), *(["Gain mIoU", "Kept mIoU"] if gain else []),
             *[f"mRR {_heading(c)}" for c in shown], "mRR", *[f"mRR {g}" for g in groups], "Worst corruption"]
     rows = []
@@ -105,9 +111,9 @@ def report_section(out_dir: str | Path) -> list[str]:
             "corruptions of the mean over severities) per channel and group, beside the blind reference (every camera "
             "image the normalisation's mean image) and the share of the vision gain each model keeps; details in "
             "[robustness.md](robustness.md) ([LaTeX](robustness.tex), [CSV](robustness.csv)).", "",
-            summary_markdown(summ), *([GAIN_NOTE, ""] if any("vision_gain" in s for s in summ.values()) else []),
+            summary_markdown(summ), *([GAIN_NOTE, ""] if has_gain(summ) else []),
             "![IoU against severity](robustness.png)", "",
-            *(["![share of the vision gain kept](robustness_gain.png)", ""] if (Path(out_dir) / "robustness_gain.png").is_file() else []),
+            *([f"![share of the vision gain kept]({GAIN_FIGURE})", ""] if (Path(out_dir) / GAIN_FIGURE).is_file() else []),
             END, ""]
 
 

@@ -29,13 +29,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from bevbench.report.robustness import CHANNELS, EXTRA_HEADINGS, HEADINGS, _f, _heading, channels_in
+from bevbench.report.robustness import CHANNELS, EXTRA_HEADINGS, GAIN_FIGURE, HEADINGS, _f, _heading, channels_in
 from bevbench.robustness import catalogue as cat
 
 #: Below this vision gain (clean minus blind IoU, absolute) the share of the gain kept is undefined: "blind".
 BLIND_GAIN = 0.01
-#: The file of the gain figure, beside robustness.png.
-GAIN_FIGURE = "robustness_gain.png"
 NOTE = (f"Share of the vision gain kept = (IoU under the corruption - blind IoU) / (clean IoU - blind IoU): 1 = the "
         "corruption costs nothing the cameras add, 0 = down to the blind score (route raster only), < 0 = worse than "
         "blind. The mIoU share is that of the mean IoU of road, lane and route. Undefined (–) where the vision gain is "
