@@ -115,21 +115,20 @@ class CrossViewAttention(nn.Module):
         c4 = torch.cat([c, one], -1)  # [...,T,4]
         return _normalize(self.img_embed(p) - self.cam_embed(c4))  # [...,T,D]
 
-    def forward(
+    def project_keys(
         self,
-        x: torch.Tensor,
-        bev_xy: torch.Tensor,
         feats: torch.Tensor,
         intrinsics: torch.Tensor,
         extrinsics: torch.Tensor,
         image_hw: tuple[int, int],
         traj: tuple[torch.Tensor, torch.Tensor] | None = None,
-    ) -> torch.Tensor:
-        """x [B,Q,D] BEV query, bev_xy [Q,2] ego metres of the query cells, feats [B,N,C,h,w],
-        intrinsics [B,N,3,3], extrinsics [B,N,4,4], optional pseudo-camera (features [B,Ct,qh,qw],
-        cell ego metres [Q,2]). Returns the updated query [B,Q,D]."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """feats [B,N,C,h,w], intrinsics [B,N,3,3], extrinsics [B,N,4,4], optional pseudo-camera (features
+        [B,Ct,qh,qw], cell ego metres [Q,2]) -> keys k [B,hd,T,dh], values v [B,hd,T,dh] and the additive
+        attention bias [B,hd,1,T] of the camera-relative query part, T = N*h*w (+ Q), camera by camera. Each
+        token's entries depend on its own camera (feature cell, K and E) only."""
         B, N, C, h, w = feats.shape
-        D = x.shape[-1]
+        D = self.heads * self.dim_head
         d, c = feature_rays(intrinsics, extrinsics, image_hw, (h, w))  # [B,N,T,3], [B,N,3]
         c_tok = c[:, :, None, :].expand_as(d)  # [B,N,T,3] camera centre of each token
         key_pos = self._key_pos(d, c_tok).reshape(B, N * h * w, D)  # [B,NT,D]
@@ -149,18 +148,47 @@ class CrossViewAttention(nn.Module):
         key, val, cen = torch.cat(keys, 1), torch.cat(vals, 1), torch.cat(centres, 1)  # [B,T,D] x2, [B,T,3]
         T = key.shape[1]
         hd, dh = self.heads, self.dim_head
-        query = x + _normalize(self.bev_embed(bev_xy / POS_SCALE_M))[None]  # [B,Q,D]
-        q = self.to_q(query).reshape(B, -1, hd, dh).transpose(1, 2)  # [B,hd,Q,dh]
         k = self.to_k(key).reshape(B, T, hd, dh).transpose(1, 2)  # [B,hd,T,dh]
         v = self.to_v(val).reshape(B, T, hd, dh).transpose(1, 2)  # [B,hd,T,dh]
         p = self.q_cam(cen / POS_SCALE_M).reshape(B, T, hd, dh).transpose(1, 2)  # [B,hd,T,dh]
-        scale = 1.0 / math.sqrt(dh)
-        bias = (-(p * k).sum(-1) * scale)[:, :, None, :]  # [B,hd,1,T]: -(P c_n).k of q_n = q - P c_n
-        z = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=scale)  # [B,hd,Q,dh]
+        bias = (-(p * k).sum(-1) * self.scale)[:, :, None, :]  # [B,hd,1,T]: -(P c_n).k of q_n = q - P c_n
+        return k, v, bias
+
+    @property
+    def scale(self) -> float:
+        return 1.0 / math.sqrt(self.dim_head)
+
+    def project_query(self, x: torch.Tensor, bev_xy: torch.Tensor) -> torch.Tensor:
+        """x [B,Q,D] BEV query, bev_xy [Q,2] ego metres of its cells -> q [B,hd,Q,dh]."""
+        B, D = x.shape[0], x.shape[-1]
+        query = x + _normalize(self.bev_embed(bev_xy / POS_SCALE_M))[None]  # [B,Q,D]
+        return self.to_q(query).reshape(B, -1, self.heads, self.dim_head).transpose(1, 2)  # [B,hd,Q,dh]
+
+    def finish(self, z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Attention output z [B,hd,Q,dh], the query x [B,Q,D] it attended from -> the updated query [B,Q,D]."""
+        B, D = x.shape[0], x.shape[-1]
         z = self.proj(z.transpose(1, 2).reshape(B, -1, D))  # [B,Q,D]
         z = self.prenorm(z + x)  # [B,Q,D]
         z = z + self.mlp(z)  # [B,Q,D]
         return self.postnorm(z)  # [B,Q,D]
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        bev_xy: torch.Tensor,
+        feats: torch.Tensor,
+        intrinsics: torch.Tensor,
+        extrinsics: torch.Tensor,
+        image_hw: tuple[int, int],
+        traj: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """x [B,Q,D] BEV query, bev_xy [Q,2] ego metres of the query cells, feats [B,N,C,h,w],
+        intrinsics [B,N,3,3], extrinsics [B,N,4,4], optional pseudo-camera (features [B,Ct,qh,qw],
+        cell ego metres [Q,2]). Returns the updated query [B,Q,D]."""
+        k, v, bias = self.project_keys(feats, intrinsics, extrinsics, image_hw, traj)  # [B,hd,T,dh] x2, [B,hd,1,T]
+        q = self.project_query(x, bev_xy)  # [B,hd,Q,dh]
+        z = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=self.scale)  # [B,hd,Q,dh]
+        return self.finish(z, x)  # [B,Q,D]
 
 
 class DecoderBlock(nn.Module):
