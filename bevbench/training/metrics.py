@@ -67,11 +67,17 @@ class BevIoU(Metric):
         tgt = target == 1  # [B,C,h,w] bool
         if bool((tgt != (target != 0)).any()):
             raise ValueError("BEV targets must be 0 or 1")
-        pred = probs > self.threshold  # [B,C,h,w] bool
+        self.update_counts(probs > self.threshold, tgt, tgt.sum(dim=(0, 2, 3)))
+
+    def update_counts(self, pred: torch.Tensor, tgt: torch.Tensor, positives: torch.Tensor) -> None:
+        """Accumulate one batch from checked inputs: ``pred`` [B,C,h,w] bool (probability > threshold), ``tgt``
+        [B,C,h,w] bool targets and their per-channel count ``positives`` [C]. For a caller that scores many
+        predictions against the same targets (the robustness passes: one update per model instance) and so
+        checks and counts them once; :meth:`update` is this after its checks."""
         tp = (pred & tgt).sum(dim=(0, 2, 3))  # [C]
         self.tp += tp
         self.fp += pred.sum(dim=(0, 2, 3)) - tp
-        self.fn += tgt.sum(dim=(0, 2, 3)) - tp
+        self.fn += positives - tp
 
     def compute(self) -> dict[str, torch.Tensor]:
         """``{"iou_road": t, "iou_lane": t, "iou_route": t, ...}`` (0-d float32 tensors, one per channel) since ``reset``."""
