@@ -159,6 +159,3 @@ def test_bad_precision_and_devices_are_user_errors():
     assert check_precision("32") == "32-true" and check_precision("bf16-mixed") == "bf16-mixed"
     with pytest.raises(BevbenchError, match="--precision"):
         check_precision("16-mixed")
-    from bevbench.robustness.parallel import shares
-
-    assert shares(6, 2) == [[0, 2, 4], [1, 3, 5]] and shares(2, 3) == [[0], [1], []]

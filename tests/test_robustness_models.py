@@ -92,6 +92,58 @@ def test_feature_cache_gives_the_same_output_and_reuses_features(batch, one_torc
     assert cache.hits == 7 + 8  # crash: 6 unchanged + the second black image; yaw: all 8
 
 
+def test_attention_merge_over_camera_partials_is_the_joint_attention(one_torch_thread):
+    from bevbench.models.cvt import CrossViewAttention
+    from bevbench.robustness.attention import _partial, merge
+
+    torch.manual_seed(0)
+    att = CrossViewAttention(8, 16, 2).eval()
+    B, N, h, w = 2, 3, 3, 5
+    feats = torch.randn(B, N, 8, h, w)
+    K = torch.tensor([[40.0, 0, 32], [0, 40.0, 18], [0, 0, 1]]).expand(B, N, 3, 3)
+    E = torch.eye(4).repeat(B, N, 1, 1)
+    E[..., :3, 3] = torch.randn(B, N, 3)
+    x = torch.randn(B, 36, 16)
+    with torch.inference_mode():
+        q = att.project_query(x, torch.randn(36, 2))  # [B,hd,Q,dh]
+        k, v, bias = att.project_keys(feats, K, E, (36, 64))  # [B,hd,N*T,dh], [B,hd,1,N*T]
+        joint = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=att.scale)
+        T = h * w
+        parts = [_partial(q, k[:, :, n * T:(n + 1) * T], v[:, :, n * T:(n + 1) * T], bias[..., n * T:(n + 1) * T], att.scale)
+                 for n in range(N)]
+        z = merge(torch.stack([o for o, _ in parts], 1), torch.stack([l for _, l in parts], 1))
+        assert (z - joint).abs().max().item() < 1e-5
+        # a removed camera = its partial left out of the merge = attention over the other cameras' tokens
+        keep = torch.cat([torch.arange(T), torch.arange(2 * T, 3 * T)])
+        fewer = torch.nn.functional.scaled_dot_product_attention(q, k[:, :, keep], v[:, :, keep], attn_mask=bias[..., keep],
+                                                                  scale=att.scale)
+        z2 = merge(torch.stack([parts[0][0], parts[2][0]], 1), torch.stack([parts[0][1], parts[2][1]], 1))
+        assert (z2 - fewer).abs().max().item() < 1e-5
+
+
+def test_attention_cache_gives_the_same_output_and_reuses_partials(batch, one_torch_thread):
+    from bevbench.robustness.attention import attach_attention, detach_attention
+
+    m = _model("cvt")
+    insts = (cat.CLEAN, cat.BLIND, cat.Instance("camera-crash", 2, ("front", "right")), cat.Instance("frame-lost", 3),
+             cat.Instance("camera-removed", 1, ("rear",)), cat.Instance("extrinsic-yaw", 2))
+    with torch.inference_mode():
+        plain = [m.module(apply_instance(batch, CAMS, inst, 0, m.norm)) for inst in insts]
+        cache = attach(m.module.net)
+        att = attach_attention(m.module.net, cache)
+        assert att is not None and attach_attention(_model("unet").module.net, None) is None
+        cache.enabled = True
+        cached = [m.module(apply_instance(batch, CAMS, inst, 0, m.norm)) for inst in insts]
+    for inst, a, b in zip(insts, plain, cached):
+        assert torch.allclose(a, b, atol=1e-4), (inst, (a - b).abs().max())
+    # (sample, camera) partials: clean 8 new; blind 4 new (the mean image under each camera's K, E: the same for the
+    # two frames, whose route rasters, hence queries, are equal too) + 4; crash 2 new (black front and right) + 6;
+    # frame-lost (seeded: 2 more black cameras) 2 new + 6; removed 6 re-used; yaw 8 new (E changed)
+    assert (att.misses, att.hits) == (8 + 4 + 2 + 2 + 0 + 8, 0 + 4 + 6 + 6 + 6 + 0)
+    detach_attention(m.module.net)
+    assert "forward" not in m.module.net.cross_views[0].__dict__
+
+
 def test_pass_dataset_applies_image_corruption_to_images_only(tmp_path):
     cfg = resolve("smoke", {"loader.camera_names": CAMS})
     root = write_synthetic_dataset(tmp_path / "d", [("Town02", 0)], 3, bev=cfg.bev)

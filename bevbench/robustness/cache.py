@@ -71,15 +71,19 @@ class FeatureCache:
         self.enabled = False
         self.hits = 0
         self.misses = 0
+        self.last_keys: list[bytes] | None = None  # the keys of the last call's images (None: cache off)
         self._store: OrderedDict[bytes, tuple[torch.Tensor, ...]] = OrderedDict()
 
     def clear(self) -> None:
         self._store.clear()
+        self.last_keys = None
 
     def __call__(self, x: torch.Tensor) -> list[torch.Tensor]:
         if not self.enabled:
+            self.last_keys = None
             return self.inner(x)
         keys = [image_key(x[i]) for i in range(x.shape[0])] if x.device.type == "cpu" else device_keys(x)
+        self.last_keys = keys
         todo: dict[bytes, int] = {}
         for i, k in enumerate(keys):
             if k in self._store:

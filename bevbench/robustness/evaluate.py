@@ -33,7 +33,8 @@ runs every forward under bf16 autocast, ``engine="openvino"`` runs the backbones
 encoder (``encode_images``: the CVT, lift) in OpenVINO Runtime on the CPU (:mod:`bevbench.robustness.engine`),
 ``encoder_batch`` caps the images per encoder call (either engine; same module), ``device`` is where the
 forwards run (a CUDA device for ``--accelerator gpu``: :mod:`bevbench.robustness.device`), and ``devices`` > 1
-splits the models over that many processes (:mod:`bevbench.robustness.parallel`).
+splits the frames' batches over that many processes (:mod:`bevbench.robustness.parallel`: ``shard`` and
+``reduce`` here).
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ import resource
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import pandas as pd
 import torch
@@ -53,6 +54,7 @@ from bevbench.data import format as fmt
 from bevbench.data.dataset import IMAGENET, Normalisation
 from bevbench.errors import BevbenchError
 from bevbench.robustness import catalogue as cat
+from bevbench.robustness.attention import PartialAttentionCache, attach_attention, detach_attention
 from bevbench.robustness.cache import FeatureCache, attach
 from bevbench.robustness.channels import check_stored_channels, union_channels
 from bevbench.robustness.device import PRECISIONS, autocast, check_precision, module_device, to_device  # noqa: F401
@@ -80,6 +82,7 @@ class LoadedModel:
     channels: list[str] = field(default_factory=lambda: list(CHANNEL_NAMES))  # its ``bev.channels`` (road, lane, route, ...)
     bev_index: list[int] = field(default_factory=list)  # positions of ``channels`` in the loader's BEV channel list
     cache: FeatureCache | None = None
+    attention: PartialAttentionCache | None = None  # the CVT's first-scale partials (CPU only; attention.py)
     calibration_free: bool = False  # output unchanged under perturbed K and E (checked on a batch)
     fixed_cameras: str = ""  # why the model cannot run with fewer cameras ("" = it can)
     norm: Normalisation | None = None  # (mean, std) of its images; None: image_normalisation of its config
@@ -208,12 +211,92 @@ def _detached_after(fn):
             return fn(models, *args, **kwargs)
         finally:
             for m, dev in zip(models, where):
+                detach_attention(m.module.net)
                 detach(m.module.net)
-                m.cache = None
+                m.cache = m.attention = None
                 if module_device(m.module) != dev:
                     m.module.to(dev)
 
     return run
+
+
+def _walk(loader, batches, passes, models, per_model, metrics, norm, device, precision, seed, progress, town) -> int:
+    """The passes: every batch of ``loader`` (``batches`` long) to every model and its instances of the batch's
+    pass, each prediction into its metric; returns the number of forwards run."""
+    from rich.progress import Progress
+
+    from bevbench.data.dataset import finalize_batch
+
+    n_forward = 0
+    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode(), autocast(precision, device):
+        task = bar.add_task(f"robustness {town}", total=len(batches))
+        for batch in loader:
+            p = batch.pop("pass")[0]
+            t0 = time.perf_counter()
+            batch = finalize_batch(to_device(batch, device), norm)
+            images = _per_norm(batch, models, norm)  # the images in each model's normalisation
+            for m in models:
+                mb = _model_batch(batch, m, images[m.norm])
+                tgt = mb["bev"] == 1  # [B,C_m,h,w]: checked and counted once for all of the model's instances
+                if bool((tgt != (mb["bev"] != 0)).any()):
+                    raise BevbenchError("BEV targets must be 0 or 1", field="bev")
+                positives = tgt.sum(dim=(0, 2, 3))  # [C_m]
+                if m.cache is not None:
+                    m.cache.enabled = passes[p].kind == "clean"
+                clean_probs = None
+                for inst in per_model[m.label][p]:
+                    if not inst.applicable:
+                        continue
+                    if inst.group == "calibration" and m.calibration_free and clean_probs is not None:
+                        probs = clean_probs
+                    else:
+                        if m.attention is not None:  # partials only where other instances re-use them (attention.py)
+                            m.attention.enabled = inst.group != "calibration"
+                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed, m.norm)).float())  # [B,C_m,h,w]
+                        n_forward += 1
+                    if inst.corruption == "clean":
+                        clean_probs = probs
+                    if bool(torch.isnan(probs).any()):
+                        raise BevbenchError(f"{m.label}: NaN predictions under {inst.key}", field="checkpoint")
+                    metrics[(m.label, inst)].update_counts(probs > m.threshold, tgt, positives)
+                if m.cache is not None:
+                    m.cache.clear()
+                if m.attention is not None:
+                    m.attention.clear()
+            passes[p].seconds += time.perf_counter() - t0
+            bar.update(task, advance=1, description=f"robustness {town}: {passes[p].corruption} {passes[p].severity or ''}")
+    return n_forward
+
+
+def share(batches: list[list[tuple[int, int]]], shard: tuple[int, int]) -> list[list[tuple[int, int]]]:
+    """Rank ``shard[0]``'s batches of ``shard[1]`` ranks: each batch in turn to the rank with the fewest frames of
+    that batch's pass so far, then the fewest frames of all passes, then the lowest rank. So every pass (the clean
+    one, with its dozens of instances, costs as much as a dozen image passes) is split evenly to one batch, and
+    the short last batch of each pass goes to the rank behind. The same on every rank; every batch in one process."""
+    rank, world = (int(v) for v in shard)
+    in_pass: dict[int, list[int]] = {}
+    total = [0] * world
+    mine = []
+    for b in batches:
+        load = in_pass.setdefault(b[0][0], [0] * world)
+        r = min(range(world), key=lambda i: (load[i], total[i], i))
+        load[r] += len(b)
+        total[r] += len(b)
+        if r == rank:
+            mine.append(b)
+    return mine
+
+
+def _reduce_counts(metrics: dict, reduce, error: BaseException | None) -> None:
+    """Every metric's ``tp``, ``fp``, ``fn`` counts replaced by their sums over the ranks: one flat int64 tensor
+    through ``reduce`` (which raises when this rank's or another rank's ``error`` is set)."""
+    states = [getattr(m, k) for m in metrics.values() for k in ("tp", "fp", "fn")]
+    flat = torch.cat([t.reshape(-1) for t in states]) if states else torch.zeros(0, dtype=torch.int64)  # [S]
+    total = reduce(flat, error).to(flat.device)  # [S]
+    a = 0
+    for t in states:
+        t.copy_(total[a: a + t.numel()].view_as(t))
+        a += t.numel()
 
 
 @_detached_after
@@ -233,6 +316,8 @@ def evaluate_models(
     engine: str = "torch",
     encoder_batch: int = ENCODER_BATCH,
     device: str | torch.device = "cpu",
+    shard: tuple[int, int] = (0, 1),
+    reduce: Callable[[torch.Tensor, BaseException | None], torch.Tensor] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
     BatchNorms first (in place), ``precision`` "bf16-mixed" runs the forwards under bf16 autocast, ``engine``
@@ -244,8 +329,6 @@ def evaluate_models(
     Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
     """
     from bevbench.models.fold import fold_batchnorm
-
-    from rich.progress import Progress
 
     from bevbench.config import parse_route_list
     from bevbench.data.datamodule import BevDataModule
@@ -311,6 +394,8 @@ def evaluate_models(
         with autocast(precision, device):
             probe(m, sample, sample_images[m.norm])
         m.cache = attach(m.module.net)
+        if device.type == "cpu":
+            m.attention = attach_attention(m.module.net, m.cache)
     passes, per_model, scenes = plan(models, sel)
     bases = [torch.utils.data.Subset(base, subset.tolist())]
     for name, sev, folder in scenes:
@@ -328,6 +413,7 @@ def evaluate_models(
     dataset = PassDataset(bases, passes, cams, seed)
     n = len(subset)
     batches = [[(p, int(i)) for i in range(a, min(a + batch_size, n))] for p in range(len(passes)) for a in range(0, n, batch_size)]
+    batches = share(batches, shard)  # this process's share of every pass (all of it in one process)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=batches, num_workers=int(workers), collate_fn=collate_passes,
         worker_init_fn=worker_init if workers else None, prefetch_factor=2 if workers else None,
@@ -342,34 +428,16 @@ def evaluate_models(
                     # under --devices N each process has its own models: torchmetrics must not all-reduce the states
                     metric.distributed_available_fn = _never
     n_forward = 0
-    with Progress(disable=not progress, transient=True) as bar, torch.inference_mode(), autocast(precision, device):
-        task = bar.add_task(f"robustness {town}", total=len(batches))
-        for batch in loader:
-            p = batch.pop("pass")[0]
-            t0 = time.perf_counter()
-            batch = finalize_batch(to_device(batch, device), norm)
-            images = _per_norm(batch, models, norm)  # the images in each model's normalisation
-            for m in models:
-                mb = _model_batch(batch, m, images[m.norm])
-                if m.cache is not None:
-                    m.cache.enabled = passes[p].kind == "clean"
-                clean_probs = None
-                for inst in per_model[m.label][p]:
-                    if not inst.applicable:
-                        continue
-                    if inst.group == "calibration" and m.calibration_free and clean_probs is not None:
-                        probs = clean_probs
-                    else:
-                        probs = torch.sigmoid(m.module(apply_instance(mb, m.cameras, inst, seed, m.norm)).float())  # [B,C_m,h,w]
-                        n_forward += 1
-                    if inst.corruption == "clean":
-                        clean_probs = probs
-                    metrics[(m.label, inst)].update(probs, mb["bev"])
-                if m.cache is not None:
-                    m.cache.clear()
-            passes[p].seconds += time.perf_counter() - t0
-            bar.update(task, advance=1, description=f"robustness {town}: {passes[p].corruption} {passes[p].severity or ''}")
+    error: BaseException | None = None
+    try:
+        n_forward = _walk(loader, batches, passes, models, per_model, metrics, norm, device, precision, seed, progress, town)
+    except Exception as exc:  # under a reduce every rank must reach it, or the others wait for this one forever
+        if reduce is None:
+            raise
+        error = exc
     del loader
+    if reduce is not None:
+        _reduce_counts(metrics, reduce, error)
     kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
 
     rows = []
@@ -413,6 +481,7 @@ def evaluate_models(
         "normalisations": {m.label: {"mean": list(m.norm[0]), "std": list(m.norm[1])} for m in models},
         "devices": 1,
         "backbone_cache": {m.label: {"hits": m.cache.hits, "misses": m.cache.misses} for m in models if m.cache is not None},
+        "attention_cache": {m.label: {"hits": m.attention.hits, "misses": m.attention.misses} for m in models if m.attention is not None},
         "passes": [{"kind": p.kind, "corruption": p.corruption, "severity": p.severity, "model_s": round(p.seconds, 3)} for p in passes],
     }
     return pd.DataFrame(rows), runtime, notes, n  # @_detached_after: the networks as they came (folded)

@@ -1,6 +1,6 @@
 """``bevbench robustness``: load every child of a sweep once (:func:`load_models`), evaluate them all under the
 corruption catalogue on one town -- in this process (:func:`bevbench.robustness.evaluate.evaluate_models`, where the
-passes are described) or split over ``--devices`` processes (:mod:`bevbench.robustness.parallel`) -- and write and
+passes are described) or with the frames split over ``--devices`` processes (:mod:`bevbench.robustness.parallel`) -- and write and
 log the outputs (:mod:`bevbench.robustness.outputs`).
 
 The evaluation's names (``evaluate_models``, ``LoadedModel``, ``Pass``, ``plan``, ``probe``, ``check_precision``,
@@ -149,7 +149,7 @@ def run_robustness(
     load_s, load_cpu = time.perf_counter() - t0, time.process_time() - c0
     kwargs = dict(frames=frames, seed=seed, batch_size=batch_size, progress=progress, fold=fold, precision=precision, engine=engine,
                   encoder_batch=encoder_batch)
-    if devices > 1 and len(models) > 1:
+    if devices > 1:
         rows, runtime, more, n = evaluate_parallel(models, data, town, sel, devices=devices, threads=threads, accelerator=accelerator,
                                                    workers=-(-int(workers) // int(devices)), **kwargs)
     else:
