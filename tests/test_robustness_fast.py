@@ -159,3 +159,17 @@ def test_bad_precision_and_devices_are_user_errors():
     assert check_precision("32") == "32-true" and check_precision("bf16-mixed") == "bf16-mixed"
     with pytest.raises(BevbenchError, match="--precision"):
         check_precision("16-mixed")
+
+
+def test_each_pass_is_shared_out_evenly_over_the_ranks():
+    from bevbench.robustness.evaluate import share
+
+    n, size = 60, 8  # 8 batches per pass, the last of 4 frames
+    batches = [[(p, i) for i in range(a, min(a + size, n))] for p in range(3) for a in range(0, n, size)]
+    parts = [share(batches, (r, 2)) for r in range(2)]
+    assert sorted(b[0] for part in parts for b in part) == sorted(b[0] for b in batches)  # each batch once
+    for p in range(3):  # every pass split to one batch, the short one to the rank behind
+        frames = [sum(len(b) for b in part if b[0][0] == p) for part in parts]
+        assert sorted(frames) == [28, 32]
+    assert [sum(len(b) for b in part) for part in parts] in ([92, 88], [88, 92])
+    assert share(batches, (0, 1)) == batches and share(batches[:1], (1, 2)) == []

@@ -50,8 +50,8 @@ def register(subparsers) -> None:
                    "batch on a GPU; 0 = all images of a batch at once): the same features, 1.3-1.4x less backbone time than "
                    "32 images per call at the quick preset on the CPU")
     p.add_argument("--devices", type=int, default=1, metavar="N",
-                   help="split the models over N processes (Lightning Fabric ddp_spawn; default 1): N CPU processes, or N GPUs "
-                   "under --accelerator gpu; --workers are shared out")
+                   help="split each pass's batches over N processes, each holding every model (Lightning Fabric ddp_spawn; "
+                   "default 1): N CPU processes, or N GPUs under --accelerator gpu; --workers are shared out")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///./mlflow.db)")
     p.add_argument("--no-log", action="store_true", help="log nothing to MLflow (no metrics on the children, no files on the parent)")
     p.set_defaults(func=run)

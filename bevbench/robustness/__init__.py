@@ -13,8 +13,10 @@
   in which arithmetic.
 * :mod:`~bevbench.robustness.evaluate`: evaluates loaded models pass by pass (probing, planning, each model's image
   normalisation, the IoUs).
-* :mod:`~bevbench.robustness.parallel`: ``--devices N``, the models split over N CPU processes or N GPUs (Fabric
-  ddp_spawn).
+* :mod:`~bevbench.robustness.parallel`: ``--devices N``, each pass's batches split over N CPU processes or N GPUs
+  (Fabric ddp_spawn), the IoU counts summed over them.
+* :mod:`~bevbench.robustness.attention`: the CVT's first-scale attention over the cameras an instance leaves
+  unchanged, computed once per batch (CPU).
 * :mod:`~bevbench.robustness.runner`: ``bevbench robustness``: loads the sweep's models once, evaluates them here or
   in parallel, writes the outputs.
 * :mod:`~bevbench.robustness.gain`: the share of the vision gain (clean - blind IoU) each corruption keeps.

@@ -1,8 +1,8 @@
 """``--accelerator`` and ``--precision`` of a robustness run: where the model forwards run and in which arithmetic.
 
-* ``cpu``: every forward on the CPU (``--devices N``: the models split over N CPU processes), optionally under
+* ``cpu``: every forward on the CPU (``--devices N``: the batches split over N CPU processes), optionally under
   ``torch.autocast("cpu", torch.bfloat16)`` (``--precision bf16-mixed``). What ``bevbench robustness`` always did.
-* ``gpu``: every forward on a CUDA device (``--devices N``: the models split over N GPUs, one process each), under
+* ``gpu``: every forward on a CUDA device (``--devices N``: the batches split over N GPUs, one process each), under
   ``torch.autocast("cuda", torch.bfloat16)`` for ``bf16-mixed``. The loader still decodes and corrupts the uint8
   images on the CPU (its workers); each batch goes to the device as uint8 and is normalised there. The OpenVINO
   engine is CPU-only.
