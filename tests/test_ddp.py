@@ -31,10 +31,6 @@ Path(os.environ["RC_DIR"], "rank-" + os.environ.get("LOCAL_RANK", "0")).write_te
 sys.exit(code)
 """
 DDP = ["--accelerator", "cpu", "--devices", "2", "--strategy", "ddp"]
-#: The two DDP training checks run on B4, as written: on the smoke preset's Lite0 backbone the 2-process fit's
-#: last.ckpt holds global_step 1 after 2 epochs and its val/loss is not the one-process value (4.841 vs 4.821).
-#: Found when smoke moved to Lite0, not yet explained: noted in docs/training.md (DDP validation).
-B4 = ["--set", "model.backbone=efficientnet_b4"]
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +78,7 @@ def test_ddp_train_two_cpu_processes(tmp_path, ddp_data):
     entry.write_text(ENTRY)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     argv = [sys.executable, str(entry), "train", "--preset", "smoke", "--data", str(ddp_data), *DDP, "--epochs", "2",
-            "--tracking-uri", uri, "--set", "loader.train=Town01:01-02", *B4]
+            "--tracking-uri", uri, "--set", "loader.train=Town01:01-02"]
     proc = subprocess.run(argv, env=_env(tmp_path / "rc"), cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert _rank_codes(tmp_path / "rc") == {"rank-0": "0", "rank-1": "0"}  # both ranks ran the command, exit 0
@@ -102,6 +98,8 @@ def test_ddp_train_two_cpu_processes(tmp_path, ddp_data):
     run_dir = tmp_path / "runs" / "cvt-focal-4cam"
     assert sorted(p.name for p in run_dir.glob("*.ckpt")) == ["best.ckpt", "last.ckpt"]  # no -v1 copies
     last = _load(run_dir / "last.ckpt")
+    # the last step's, also when val/loss did not improve in the last epoch (this seeded smoke fit's second epoch does
+    # not: Lightning 2.6's save_last=True then left last.ckpt at step 1; training/run.py writes it on its own)
     assert last["global_step"] == 2 and last["hyper_parameters"]["config"]["train"]["strategy"] == "ddp"
     assert _load(run_dir / "best.ckpt")["state_dict"].keys() == last["state_dict"].keys()
 
@@ -169,7 +167,7 @@ def test_ddp_validation_is_reduced_over_the_ranks(tmp_path, ddp_data):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     # validation on Town01:00 (4 frames): 2 per rank under DDP, one batch of 4 in one process
     argv = [sys.executable, str(entry), "train", "--preset", "smoke", "--data", str(ddp_data), *DDP, "--epochs", "2",
-            "--tracking-uri", uri, "--set", "loader.train=Town01:01-02", "--set", "train.log_images=false", *B4]
+            "--tracking-uri", uri, "--set", "loader.train=Town01:01-02", "--set", "train.log_images=false"]
     proc = subprocess.run(argv, env=_env(tmp_path / "rc"), cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     client, runs = _experiment_runs(uri)
@@ -188,7 +186,7 @@ def test_ddp_validation_is_reduced_over_the_ranks(tmp_path, ddp_data):
         assert h[-1].value == pytest.approx(got[key], abs=1e-5), key
 
     best = _load(run_dir / "best.ckpt")
-    state = next(v for k, v in best["callbacks"].items() if k.startswith("ModelCheckpoint"))
+    state = next(v for k, v in best["callbacks"].items() if k.startswith("ModelCheckpoint{'monitor': 'val/loss'"))
     losses = [m.value for m in hist["val/loss"]]
     assert float(state["best_model_score"]) == pytest.approx(min(losses), abs=1e-6)  # chosen on the reduced value
     assert best["epoch"] == losses.index(min(losses))  # the epoch of the lowest reduced val/loss

@@ -160,7 +160,11 @@ def train(
 
     cams = camera_names(cfg.loader)
     callbacks = [
-        ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/loss", mode="min", save_top_k=1, save_last=True, enable_version_counter=False),
+        ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/loss", mode="min", save_top_k=1, enable_version_counter=False),
+        # last.ckpt: its own unmonitored checkpoint, written at every validation (epoch end). Lightning 2.6's
+        # save_last=True writes last.ckpt only when the monitored checkpoint was saved at that step, i.e. when
+        # val/loss improved: after an epoch that did not improve, last.ckpt (the resume point) lagged behind.
+        ModelCheckpoint(dirpath=run_dir, filename="last", save_top_k=1, enable_version_counter=False),
         LearningRateMonitor(logging_interval="step"),
         RichProgressBar(),
         CheckpointArtifacts(run_dir),
