@@ -3,7 +3,8 @@
     python benchmarks/robustness.py [--preset quick] [--grid study|extended] [--frames 16] [--project-frames 300] \\
         [--workers 2] [--threads 1] [--corruptions NAME ...] [--no-fold] [--precision bf16-mixed] [--devices N] \\
         [--accelerator auto|cpu|gpu] [--engine openvino] [--encoder-batch N] \\
-        [--baseline | --baseline-torch | --baseline-whole-batch] --out reports/benchmarks/robustness.json
+        [--baseline | --baseline-torch | --baseline-whole-batch | --baseline-no-attention-cache] \
+        --out reports/benchmarks/robustness.json
 
 The models of a sweep grid (``--grid``: ``study``, the preset's six: CVT 3/4 cameras and UNet 4 cameras, focal and
 L1; ``extended`` adds the registry's further models, e.g. lift) are built with random weights (``model.pretrained
@@ -25,7 +26,8 @@ the CPU and the whole batch on a GPU, ``auto`` = the GPU when torch sees CUDA, 1
 ``--baseline`` first runs the baseline (no fold, fp32, torch, the whole batch per backbone call, 1 process) in the
 same process on the same data, then the chosen path, and writes both (``baseline``, ``fast``); ``--baseline-torch``
 makes the baseline the chosen path on ``--engine torch``, ``--baseline-whole-batch`` the chosen path with
-``--encoder-batch 0``; either way with
+``--encoder-batch 0``, ``--baseline-no-attention-cache`` the chosen path without the CVT's first-scale attention
+cache (``bevbench/robustness/attention.py``); either way with
 ``speedup_wall`` / ``speedup_cpu`` and ``max_iou_diff`` (the largest IoU difference of any model, corruption,
 severity and channel between the two: the price of the fast path's numerics).
 """
@@ -68,7 +70,7 @@ def _models(preset: str, grid: str = "study"):
 
 
 def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine: str = "torch",
-            encoder_batch: int = 0, accelerator: str = "cpu") -> tuple[dict, object]:
+            encoder_batch: int = 0, accelerator: str = "cpu", attention_cache: bool = True) -> tuple[dict, object]:
     """One timed run of the catalogue; returns its figures and the result rows."""
     import torch
 
@@ -78,7 +80,7 @@ def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine
     models = _models(args.preset, args.grid)
     build_s = time.perf_counter() - t0
     kw = dict(frames=args.frames, batch_size=args.batch_size, fold=fold, precision=precision, engine=engine,
-              encoder_batch=encoder_batch)
+              encoder_batch=encoder_batch, attention_cache=attention_cache)
     if devices > 1:
         from bevbench.robustness.parallel import evaluate_parallel
 
@@ -91,6 +93,7 @@ def measure(args, data, sel, *, fold: bool, precision: str, devices: int, engine
     projected = rt["setup_s"] + per_frame * args.project_frames
     out = {
         "fold": fold, "precision": precision, "devices": devices, "engine": engine, "encoder_batch": encoder_batch,
+        "attention_cache": attention_cache, "attention_cache_hits": rt.get("attention_cache", {}),
         "accelerator": accelerator, "device_name": rt.get("device_name", "cpu"),
         "engine_setup_s": round(rt.get("engine_setup_s", 0.0), 2),
         "frames": n,
@@ -156,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
                        help="the baseline is the chosen path with --engine torch (same fold, precision, devices): what the engine buys")
     which.add_argument("--baseline-whole-batch", action="store_true",
                        help="the baseline is the chosen path with --encoder-batch 0: what capping the backbone's batch buys")
+    which.add_argument("--baseline-no-attention-cache", action="store_true",
+                       help="the baseline is the chosen path without the CVT's first-scale attention cache: what it buys")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
@@ -192,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
             baseline = dict(chosen, engine="torch")
         elif args.baseline_whole_batch:
             baseline = dict(chosen, encoder_batch=0)
+        elif args.baseline_no_attention_cache:
+            baseline = dict(chosen, attention_cache=False)
         elif args.baseline:
             baseline = dict(fold=False, precision="32-true", devices=1, accelerator=accelerator)
         if baseline is not None:

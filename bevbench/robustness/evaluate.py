@@ -5,7 +5,9 @@ One loader walks the frames once per *pass*; each batch is fed to every model (e
 * **pass 0, clean images**: the clean evaluation plus every sensor and calibration instance, which only change
   one model's batch (:func:`bevbench.robustness.ops.apply_instance`). For the CVT a
   :class:`~bevbench.robustness.cache.FeatureCache` reuses the backbone features of unchanged and black images,
-  so these instances cost little more than the network after the backbone.
+  so these instances cost little more than the network after the backbone; on the CPU a
+  :class:`~bevbench.robustness.attention.PartialAttentionCache` also re-uses the CVT's first-scale attention over
+  the cameras a sensor instance (or the blind reference) leaves unchanged.
 * **one pass per image corruption and severity**: the albumentations corruption is applied in the loader
   workers (:class:`~bevbench.robustness.loader.PassDataset`), the same corrupted frames for every model.
 * **one pass per rendered scene shift**: the same frames from the re-rendered dataset.
@@ -317,6 +319,7 @@ def evaluate_models(
     encoder_batch: int = ENCODER_BATCH,
     device: str | torch.device = "cpu",
     shard: tuple[int, int] = (0, 1),
+    attention_cache: bool = True,
     reduce: Callable[[torch.Tensor, BaseException | None], torch.Tensor] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Evaluate loaded ``models`` on every route of ``town`` in ``data`` under ``sel``; ``fold`` folds their
@@ -324,7 +327,13 @@ def evaluate_models(
     "openvino" runs the image encoders (networks with ``encode_images``) in OpenVINO on the CPU, and with
     ``encoder_batch`` > 0 (either engine) they run on at most that many images per call
     (:mod:`bevbench.robustness.engine`, in place, undone at the end). ``device``: where the forwards run (the
-    models are moved there and back; a CUDA device only with ``engine="torch"``).
+    models are moved there and back; a CUDA device only with ``engine="torch"``). ``shard`` = (rank, world):
+    evaluate only this rank's share of the run's batches (:func:`share`: every model, every pass; the batches are
+    the same in any world), then ``reduce(counts, error)`` sums the flat int64 tensor of every metric's counts
+    over the ranks (:mod:`bevbench.robustness.parallel`; the IoUs are then those of one process, to the bit) and
+    raises on every rank when ``error`` (this rank's exception in the loop, else None) or another rank's is set.
+    ``attention_cache`` False: the CVT's first cross-view attention is not cached (:mod:`~bevbench.robustness.attention`;
+    the benchmark's baseline).
 
     Returns (rows: one per model, instance and camera variant with ``iou_<channel>``; runtime; notes; frames).
     """
@@ -394,7 +403,7 @@ def evaluate_models(
         with autocast(precision, device):
             probe(m, sample, sample_images[m.norm])
         m.cache = attach(m.module.net)
-        if device.type == "cpu":
+        if device.type == "cpu" and attention_cache:
             m.attention = attach_attention(m.module.net, m.cache)
     passes, per_model, scenes = plan(models, sel)
     bases = [torch.utils.data.Subset(base, subset.tolist())]
