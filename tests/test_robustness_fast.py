@@ -173,3 +173,23 @@ def test_each_pass_is_shared_out_evenly_over_the_ranks():
         assert sorted(frames) == [28, 32]
     assert [sum(len(b) for b in part) for part in parts] in ([92, 88], [88, 92])
     assert share(batches, (0, 1)) == batches and share(batches[:1], (1, 2)) == []
+
+
+def test_a_bad_file_in_one_ranks_share_stops_every_rank_with_one_line(tmp_path):
+    """Under --devices 2 a corrupt JPEG that only rank 1 reads (the second batch of the clean pass) ends the run on
+    both ranks with that file's error, instead of leaving rank 0 waiting at the reduce."""
+    from bevbench.data.synthetic import write_synthetic_dataset
+    from bevbench.errors import BevbenchError
+    from bevbench.robustness import catalogue as cat
+    from bevbench.robustness.parallel import evaluate_parallel
+    from bevbench.robustness.runner import LoadedModel
+
+    cfg = resolve("smoke")
+    data = write_synthetic_dataset(tmp_path / "data", [("Town02", 0)], 16, rig=cfg.rig, bev=cfg.bev)
+    bad = Path(data) / "Town02" / "route_00" / "images" / "front" / "000012.jpg"
+    bad.write_bytes(b"\xff\xd8 not a jpeg")
+    models = [LoadedModel("cvt", "run", _module("cvt"), ["left", "front", "right", "rear"], 0.5)]
+    with pytest.raises(BevbenchError, match="000012.jpg") as err:
+        evaluate_parallel(models, data, "Town02", cat.make_selection(["camera-crash"], [1]), devices=2, threads=1,
+                          workers=0, frames=0, batch_size=8)
+    assert "failed:" not in str(err.value) and "\n" not in str(err.value)  # the reading rank's own one line

@@ -34,6 +34,10 @@ from bevbench.errors import BevbenchError
 from bevbench.robustness.evaluate import evaluate_models
 
 
+class _FailedElsewhere(BevbenchError):
+    """Another rank's exception, raised on this one at the reduce (the caller reports that rank's own error)."""
+
+
 def _sync(counts: torch.Tensor, error: BaseException | None) -> torch.Tensor:
     """``reduce`` of :func:`~bevbench.robustness.evaluate.evaluate_models` under torch.distributed: every rank's
     error message first (all_gather_object), raised on every rank when any is set (this rank's own exception on
@@ -46,7 +50,7 @@ def _sync(counts: torch.Tensor, error: BaseException | None) -> torch.Tensor:
         raise error
     for rank, message in enumerate(errors):
         if message is not None:
-            raise BevbenchError(f"rank {rank} failed: {message}")
+            raise _FailedElsewhere(f"rank {rank} failed: {message}")
     total = counts.detach().to("cpu", torch.int64).clone()
     dist.all_reduce(total, op=dist.ReduceOp.SUM)
     return total
@@ -64,6 +68,8 @@ def _rank_main(fabric, models, data, town, sel, kwargs: dict[str, Any], threads:
     try:
         result = evaluate_models(models, data, town, sel, progress=bool(kwargs.pop("progress", False)) and rank == 0,
                                  device=fabric.device, shard=(rank, world), reduce=_sync, **kwargs)
+    except _FailedElsewhere as exc:  # the failing rank reports its own error; this one's says where it came from
+        error = f"({exc})"
     except BevbenchError as exc:  # a user error: raised on every rank (setup is the same; the loop's at _sync)
         error = str(exc)
     if result is not None and rank:
@@ -79,8 +85,8 @@ def merge(gathered: list[tuple[int, Any, str | None]]) -> tuple[pd.DataFrame, di
     """Rank 0's ``evaluate_models`` result (its rows hold the counts of every rank) with the ranks' runtimes
     merged (module docstring); the first rank's error, if any, as a :class:`BevbenchError`."""
     errors = [e for _, _, e in sorted(gathered, key=lambda g: g[0]) if e]
-    if errors:
-        raise BevbenchError(errors[0])
+    if errors:  # a rank's own error first, before the others' "(rank r failed: ...)"
+        raise BevbenchError(sorted(errors, key=lambda e: e.startswith("("))[0])
     parts = [r for _, r, _ in sorted(gathered, key=lambda g: g[0])]
     rows, first, notes, n = parts[0]
     rts = [p[1] for p in parts]
