@@ -434,7 +434,7 @@ def evaluate_models(
             for inst in insts:
                 if inst.applicable:
                     metrics[(m.label, inst)] = metric = BevIoU(m.threshold, m.channels).to(device)
-                    # under --devices N each process has its own models: torchmetrics must not all-reduce the states
+                    # under --devices N the counts are summed once, explicitly (reduce): no torchmetrics all-reduce
                     metric.distributed_available_fn = _never
     n_forward = 0
     error: BaseException | None = None

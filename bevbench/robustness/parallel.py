@@ -2,9 +2,9 @@
 processes under ``--accelerator cpu``, one process per GPU under ``--accelerator gpu`` (each rank's forwards on its
 own device, ``fabric.device``; the collectives over gloo either way, since they only carry counts and results).
 
-Every rank holds every model and walks the same list of batches (pass by pass, 8 frames each), evaluating the
-batches ``rank, rank + N, ...`` of it (:func:`bevbench.robustness.evaluate.evaluate_models`, ``shard``) with its
-own loader: each corrupted batch is decoded and corrupted once in the whole run, and the ranks share the work
+Every rank holds every model and builds the same list of batches (pass by pass, ``--batch-size`` frames each),
+evaluating its share of every pass (:func:`bevbench.robustness.evaluate.share`, the ``shard`` of
+:func:`~bevbench.robustness.evaluate.evaluate_models`: each pass split evenly to one batch) with its own loader: each corrupted batch is decoded and corrupted once in the whole run, and the ranks share the work
 of every pass and model evenly whatever the models (the clean pass, with its cached-feature instances, costs
 as much as a dozen image passes). Each (model, instance) metric's true-positive, false-positive and
 false-negative counts are then summed over the ranks (one ``all_reduce`` of a flat int64 tensor, ``reduce``):
@@ -65,29 +65,32 @@ def _rank_main(fabric, models, data, town, sel, kwargs: dict[str, Any], threads:
     rank, world = fabric.global_rank, fabric.world_size
     result = None
     error = None
+    own = True  # False: the error was another rank's, raised here at the reduce
     try:
         result = evaluate_models(models, data, town, sel, progress=bool(kwargs.pop("progress", False)) and rank == 0,
                                  device=fabric.device, shard=(rank, world), reduce=_sync, **kwargs)
     except _FailedElsewhere as exc:  # the failing rank reports its own error; this one's says where it came from
-        error = f"({exc})"
+        error, own = str(exc), False
     except BevbenchError as exc:  # a user error: raised on every rank (setup is the same; the loop's at _sync)
         error = str(exc)
     if result is not None and rank:
         result = (None, result[1], None, None)  # rank 0's rows already hold every rank's counts: the runtime only
     gathered: list[Any] = [None] * world
-    dist.all_gather_object(gathered, (rank, result, error))
+    dist.all_gather_object(gathered, (rank, result, error, own))
     dist.barrier()
     dist.destroy_process_group()
     return gathered if rank == 0 else None
 
 
-def merge(gathered: list[tuple[int, Any, str | None]]) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
+def merge(gathered: list[tuple[int, Any, str | None, bool]]) -> tuple[pd.DataFrame, dict[str, Any], list[str], int]:
     """Rank 0's ``evaluate_models`` result (its rows hold the counts of every rank) with the ranks' runtimes
-    merged (module docstring); the first rank's error, if any, as a :class:`BevbenchError`."""
-    errors = [e for _, _, e in sorted(gathered, key=lambda g: g[0]) if e]
-    if errors:  # a rank's own error first, before the others' "(rank r failed: ...)"
-        raise BevbenchError(sorted(errors, key=lambda e: e.startswith("("))[0])
-    parts = [r for _, r, _ in sorted(gathered, key=lambda g: g[0])]
+    merged (module docstring); an error as a :class:`BevbenchError`: the first rank's own one, else the first
+    "rank r failed" (a rank whose own exception was not a user error)."""
+    ranked = sorted(gathered, key=lambda g: g[0])
+    errors = [e for _, _, e, own in ranked if e and own] + [e for _, _, e, own in ranked if e and not own]
+    if errors:
+        raise BevbenchError(errors[0])
+    parts = [r for _, r, _, _ in ranked]
     rows, first, notes, n = parts[0]
     rts = [p[1] for p in parts]
     runtime = dict(first)
